@@ -1,0 +1,25 @@
+"""``sitl``: simulation, replay, benchmarks and analyses."""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+
+from companion.clitools import build_parser, dispatch
+
+COMMANDS = [
+    ("simulate", "sitl.simulate_cli", "simulate a scenario and write truth and sensor streams"),
+    ("replay", "sitl.replay", "play the autopilot side of a scenario or real log to the service"),
+    ("bench speed", "sitl.bench_speed", "filter speed, side by side with FilterPy"),
+    ("bench accuracy", "sitl.bench_accuracy", "Table I: variants vs the benchmark [12] over scenarios"),
+    ("bench logs", "sitl.bench_logs", "outage errors on the real flight logs"),
+    ("bench service", "sitl.bench_service", "service latency and throughput"),
+    ("bench parsers", "sitl.bench_parsers", "device parser throughput"),
+    ("analyze sensitivity", "sitl.analyze_sensitivity", "Monte Carlo sensitivity of eqs. (3)-(4), Fig. 3"),
+    ("analyze divergence", "sitl.analyze_divergence", "Fig. 5/6: static integration vs random processes"),
+    ("fuzz", "sitl.fuzz", "coverage-guided fuzzing of every parser"),
+]
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    parser = build_parser("sitl", "Simulated helicopter, replay harness and benchmarks", COMMANDS)
+    return dispatch(parser, argv)
