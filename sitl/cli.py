@@ -14,6 +14,7 @@ COMMANDS = [
     ("bench logs", "sitl.bench_logs", "outage errors on the real flight logs"),
     ("bench service", "sitl.bench_service", "service latency and throughput"),
     ("bench parsers", "sitl.bench_parsers", "device parser throughput"),
+    ("bench allan", "sitl.bench_allan", "Allan deviation speed, side by side with allantools"),
     ("analyze sensitivity", "sitl.analyze_sensitivity", "Monte Carlo sensitivity of eqs. (3)-(4), Fig. 3"),
     ("analyze divergence", "sitl.analyze_divergence", "Fig. 5/6: static integration vs random processes"),
     ("fuzz", "sitl.fuzz", "coverage-guided fuzzing of every parser"),
