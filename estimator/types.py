@@ -87,7 +87,7 @@ class GnssFix:
     def dop_norm(self) -> float:
         """norm(sigma_i^gps) of eq. (25): the Euclidean norm of (HDOP, VDOP); NaN parts are skipped."""
         parts = [d for d in (self.hdop, self.vdop) if np.isfinite(d)]
-        return float(np.hypot(*parts)) if len(parts) == 2 else (parts[0] if parts else NAN)
+        return float(np.hypot(parts[0], parts[1])) if len(parts) == 2 else (parts[0] if parts else NAN)
 
 
 @dataclass(frozen=True, slots=True)

@@ -1,0 +1,495 @@
+"""``sitl replay``: the scripted autopilot that plays a scenario or a real log to the service.
+
+It plays the autopilot's side of the MAVLink link over real loopback UDP (the service listens with
+``udpin``): HIGHRES_IMU, ATTITUDE_QUATERNION, GPS_RAW_INT (repeated at the request rate with the same
+``time_usec`` as ArduPilot does), HEARTBEAT, SYSTEM_TIME and GPS_GLOBAL_ORIGIN at the recorded rates,
+paced in real time or at a speed-up factor; it answers what the service asks as an autopilot does
+(TIMESYNC, MAV_CMD_REQUEST_MESSAGE, MAV_CMD_SET_MESSAGE_INTERVAL, MAV_CMD_SET_EKF_SOURCE_SET,
+SET_GPS_GLOBAL_ORIGIN, each with COMMAND_ACK where the protocol has one) and records everything the
+service sends back. ``--offline`` feeds the same source straight into the service's processing core,
+without sockets.
+"""
+
+from __future__ import annotations
+
+import argparse
+import asyncio
+import contextlib
+import math
+import os
+import signal
+import socket
+import subprocess
+import sys
+import tempfile
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from sitl.replay_source import ReplayInput, load_source, parse_outage
+from sitl.scoring import Estimates, Score, figure, score, table, write_csv
+
+AUTOPILOT_SYSID = 1
+AUTOPILOT_COMPID = 1
+
+
+def _mav() -> Any:
+    from pymavlink.dialects.v20 import ardupilotmega as mavlink2
+
+    m = mavlink2.MAVLink(None, srcSystem=AUTOPILOT_SYSID, srcComponent=AUTOPILOT_COMPID)
+    m.robust_parsing = True
+    return m
+
+
+def _deg_e7(x: float) -> int:
+    return int(round(x * 1e7))
+
+
+def build_timeline(inp: ReplayInput, mav: Any) -> list[tuple[int, Any]]:
+    """(t_us, message) for every message the autopilot streams, in time order."""
+    from pymavlink.dialects.v20 import ardupilotmega as mavlink2
+
+    ev: list[tuple[int, int, Any]] = []
+    for s in inp.imu:
+        a, g = s.acc_body_mps2, s.gyro_body_radps
+        ev.append((s.t_us, 0, mav.highres_imu_encode(
+            s.t_us, float(a[0]), float(a[1]), float(a[2]), float(g[0]), float(g[1]), float(g[2]),
+            0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0x3F)))
+    last_gyro = np.zeros(3)
+    imu_t = np.array([s.t_us for s in inp.imu], dtype=np.int64)
+    for att in inp.attitude:
+        q = att.q_ned_from_body_wxyz
+        k = int(np.searchsorted(imu_t, att.t_us, side="right")) - 1
+        last_gyro = inp.imu[k].gyro_body_radps if k >= 0 else last_gyro
+        ev.append((att.t_us, 1, mav.attitude_quaternion_encode(
+            att.t_us // 1000, float(q[0]), float(q[1]), float(q[2]), float(q[3]),
+            float(last_gyro[0]), float(last_gyro[1]), float(last_gyro[2]))))
+    for fix in inp.gnss:
+        ev.append((fix.t_us, 2, gps_raw_int(mav, fix)))
+    t0, t1 = inp.span_us
+    t0 -= t0 % 1_000_000
+    for t in range(t0, t1 + 1, 1_000_000):
+        ev.append((t, 3, mav.heartbeat_encode(
+            mavlink2.MAV_TYPE_HELICOPTER,
+            mavlink2.MAV_AUTOPILOT_ARDUPILOTMEGA if inp.autopilot == "ardupilot" else mavlink2.MAV_AUTOPILOT_PX4,
+            mavlink2.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, 0, mavlink2.MAV_STATE_ACTIVE)))
+        ev.append((t, 4, mav.system_time_encode(0, t // 1000)))
+    ev.sort(key=lambda e: (e[0], e[1]))
+    return [(t, m) for t, _, m in ev]
+
+
+def gps_raw_int(mav: Any, g: Any) -> Any:
+    vel = g.vel_ned_mps
+    if vel is not None:
+        v_h = math.hypot(float(vel[0]), float(vel[1]))
+        vel_cms = min(int(round(v_h * 100)), 65534)
+        cog = int(round(math.degrees(math.atan2(float(vel[1]), float(vel[0]))) % 360 * 100)) % 36000
+    else:
+        vel_cms, cog = 65535, 65535
+
+    def dop(x: float) -> int:
+        return 65535 if not math.isfinite(x) else min(int(round(x * 100)), 65534)
+
+    def mm(x: float) -> int:
+        return 0 if not math.isfinite(x) else min(int(round(x * 1000)), 2**32 - 1)
+
+    return mav.gps_raw_int_encode(
+        g.t_us, int(g.fix_type), _deg_e7(g.lat_deg), _deg_e7(g.lon_deg), int(round(g.alt_m * 1000)),
+        dop(g.hdop), dop(g.vdop), vel_cms, cog, 255 if g.num_sats < 0 else min(g.num_sats, 254),
+        0, mm(g.h_acc_m), mm(g.v_acc_m), mm(g.vel_acc_mps), 0, 0)
+
+
+@dataclass(slots=True)
+class Received:
+    wall_s: float
+    msg: Any
+
+
+@dataclass(slots=True)
+class AutopilotState:
+    origin_set: bool
+    source_set: int = 1
+    interval_requests: dict[int, float] = field(default_factory=dict)
+    commands: list[tuple[int, list[float]]] = field(default_factory=list)
+    source_set_changes: list[tuple[float, int]] = field(default_factory=list)
+
+
+class ScriptedAutopilot(asyncio.DatagramProtocol):
+    """The autopilot end of a UDP link: streams the timeline and answers the service."""
+
+    def __init__(self, inp: ReplayInput, on_rx: Callable[[Received], None] | None = None) -> None:
+        self.inp = inp
+        self.mav = _mav()
+        self.rx_mav = _mav()
+        self.transport: asyncio.DatagramTransport | None = None
+        self.received: list[Received] = []
+        self.raw_rx: list[tuple[float, bytes]] = []
+        self.state = AutopilotState(origin_set=inp.origin is not None)
+        self.origin = inp.origin
+        self.now_us = inp.span_us[0]
+        self.service_seen = asyncio.Event()
+        self.bad_rx = 0
+        self.on_rx = on_rx
+
+    # -- sending --------------------------------------------------------------------------------
+    def connection_made(self, transport: asyncio.BaseTransport) -> None:
+        assert isinstance(transport, asyncio.DatagramTransport)
+        self.transport = transport
+
+    def send(self, msg: Any) -> None:
+        if self.transport is None or self.transport.is_closing():
+            return
+        buf = msg.pack(self.mav)
+        self.mav.seq = (self.mav.seq + 1) % 256
+        self.transport.sendto(buf)
+
+    def send_origin(self) -> None:
+        if self.origin is None:
+            return
+        o = self.origin
+        self.send(self.mav.gps_global_origin_encode(
+            _deg_e7(math.degrees(o.lat_rad)), _deg_e7(math.degrees(o.lon_rad)), int(round(o.alt_m * 1000)),
+            self.now_us))
+
+    # -- receiving ------------------------------------------------------------------------------
+    def datagram_received(self, data: bytes, addr: tuple[str | Any, int]) -> None:
+        wall = time.monotonic()
+        self.raw_rx.append((wall, data))
+        for m in self.rx_mav.parse_buffer(data) or []:
+            if m.get_type() == "BAD_DATA":
+                self.bad_rx += 1
+                continue
+            rec = Received(wall, m)
+            self.received.append(rec)
+            self.service_seen.set()
+            self._answer(m)
+            if self.on_rx is not None:
+                self.on_rx(rec)
+
+    def _ack(self, m: Any, command: int, result: int) -> None:
+        self.send(self.mav.command_ack_encode(command, result, 0, 0, m.get_srcSystem(), m.get_srcComponent()))
+
+    def _answer(self, m: Any) -> None:
+        from pymavlink.dialects.v20 import ardupilotmega as mavlink2
+
+        t = m.get_type()
+        if t == "TIMESYNC" and m.tc1 == 0:
+            self.send(self.mav.timesync_encode(self.now_us * 1000, m.ts1))
+        elif t == "COMMAND_LONG" and m.target_system in (0, AUTOPILOT_SYSID):
+            params = [m.param1, m.param2, m.param3, m.param4, m.param5, m.param6, m.param7]
+            self.state.commands.append((m.command, params))
+            if m.command == mavlink2.MAV_CMD_SET_MESSAGE_INTERVAL:
+                self.state.interval_requests[int(m.param1)] = float(m.param2)
+                self._ack(m, m.command, mavlink2.MAV_RESULT_ACCEPTED)
+            elif m.command == mavlink2.MAV_CMD_REQUEST_MESSAGE:
+                wanted = int(m.param1)
+                if wanted == mavlink2.MAVLINK_MSG_ID_GPS_GLOBAL_ORIGIN:
+                    if self.origin is None:
+                        self._ack(m, m.command, mavlink2.MAV_RESULT_FAILED)
+                    else:
+                        self._ack(m, m.command, mavlink2.MAV_RESULT_ACCEPTED)
+                        self.send_origin()
+                else:
+                    self._ack(m, m.command, mavlink2.MAV_RESULT_ACCEPTED)
+            elif m.command == mavlink2.MAV_CMD_SET_EKF_SOURCE_SET:
+                wanted_set = int(m.param1)
+                ok = wanted_set in (1, 2, 3)
+                if ok and wanted_set != self.state.source_set:
+                    self.state.source_set = wanted_set
+                    self.state.source_set_changes.append((self.now_us / 1e6, wanted_set))
+                self._ack(m, m.command, mavlink2.MAV_RESULT_ACCEPTED if ok else mavlink2.MAV_RESULT_DENIED)
+            else:
+                self._ack(m, m.command, mavlink2.MAV_RESULT_UNSUPPORTED)
+        elif t == "SET_GPS_GLOBAL_ORIGIN" and m.target_system in (0, AUTOPILOT_SYSID):
+            from estimator.geodesy import Origin
+
+            if self.origin is None:  # ArduPilot accepts the origin once
+                self.origin = Origin.from_deg(m.latitude * 1e-7, m.longitude * 1e-7, m.altitude * 1e-3)
+            self.send_origin()
+
+    def error_received(self, exc: Exception) -> None:  # ICMP port unreachable before the service binds
+        pass
+
+
+def collect_estimates(received: list[Received]) -> tuple[Estimates, list[str]]:
+    """VISION_POSITION_ESTIMATE (or ODOMETRY when no VPE) and VISION_SPEED_ESTIMATE from the record."""
+    vpe = [r for r in received if r.msg.get_type() == "VISION_POSITION_ESTIMATE"]
+    use_odo = not vpe
+    rows = vpe or [r for r in received if r.msg.get_type() == "ODOMETRY"]
+    t, pos, sig, rc, wall = [], [], [], [], []
+    for r in rows:
+        m = r.msg
+        t.append(m.usec if not use_odo else m.time_usec)
+        pos.append((m.x, m.y, m.z))
+        cov = m.covariance if not use_odo else m.pose_covariance
+        sig.append(math.sqrt(cov[0] + cov[6] + cov[11]) if cov and math.isfinite(cov[0]) else math.nan)
+        rc.append(m.reset_counter)
+        wall.append(r.wall_s)
+    vse = [r.msg for r in received if r.msg.get_type() == "VISION_SPEED_ESTIMATE"]
+    est = Estimates(
+        np.array(t, dtype=np.int64),
+        np.array(pos, dtype=np.float64).reshape(-1, 3),
+        np.array(sig, dtype=np.float64),
+        np.array(rc, dtype=np.int64),
+        np.array(wall, dtype=np.float64),
+        np.array([m.usec for m in vse], dtype=np.int64),
+        np.array([(m.x, m.y, m.z) for m in vse], dtype=np.float64).reshape(-1, 3),
+    )
+    texts = [f"{r.msg.severity}: {r.msg.text}" for r in received if r.msg.get_type() == "STATUSTEXT"]
+    return est, texts
+
+
+@dataclass(slots=True)
+class ReplayResult:
+    inp: ReplayInput
+    estimates: Estimates
+    score: Score
+    autopilot: AutopilotState
+    received: list[Received]
+    raw_rx: list[tuple[float, bytes]]
+    service_exit: int | None = None
+
+
+def free_udp_port() -> int:
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+        s.bind(("127.0.0.1", 0))
+        return int(s.getsockname()[1])
+
+
+class LiveStatus:
+    """One status line: mode, time in outage, reported position sigma, error against the reference."""
+
+    def __init__(self, inp: ReplayInput, stream: Any = sys.stderr) -> None:
+        self.inp = inp
+        self.stream = stream
+        self.tty = bool(getattr(stream, "isatty", lambda: False)())
+        self.mode = "waiting"
+        self.last_print = 0.0
+        self.outage_start_us: int | None = None
+
+    def on_rx(self, r: Received) -> None:
+        m = r.msg
+        t = m.get_type()
+        if t == "NAMED_VALUE_FLOAT" and m.name.lower().startswith("mode"):
+            self.mode = {0: "normal", 1: "outage", 2: "aligning", 3: "recovering"}.get(int(m.value), str(m.value))
+        elif t == "STATUSTEXT":
+            self._print(f"[service] {m.text}", newline=True)
+        elif t == "VISION_POSITION_ESTIMATE" and r.wall_s - self.last_print > (0.2 if self.tty else 5.0):
+            self.last_print = r.wall_s
+            ref = self.inp.reference.pos_at(np.array([m.usec]))[0]
+            err = math.hypot(m.x - ref[0], m.y - ref[1]) if np.all(np.isfinite(ref)) else math.nan
+            sigma = math.sqrt(m.covariance[0] + m.covariance[6]) if math.isfinite(m.covariance[0]) else math.nan
+            t0 = self.inp.span_us[0]
+            in_out = next(((a, b) for a, b in self.inp.outages if a <= m.usec < b), None)
+            jam = f"jammed {(m.usec - in_out[0]) / 1e6:5.1f} s" if in_out else "GNSS ok       "
+            self._print(
+                f"t={(m.usec - t0) / 1e6:6.1f} s  mode={self.mode:<9} {jam}  sigma_h={sigma:5.2f} m  "
+                f"error_h={err:6.2f} m  reset={m.reset_counter}",
+                newline=not self.tty,
+            )
+
+    def _print(self, text: str, newline: bool) -> None:
+        if self.tty:
+            self.stream.write("\r\x1b[2K" + text + ("\n" if newline else ""))
+        else:
+            self.stream.write(text + "\n")
+        self.stream.flush()
+
+    def done(self) -> None:
+        if self.tty:
+            self.stream.write("\n")
+
+
+async def run_online(
+    inp: ReplayInput,
+    host: str,
+    port: int,
+    *,
+    speed: float,
+    wait_service_s: float = 20.0,
+    tail_s: float = 1.0,
+    live: LiveStatus | None = None,
+    progress: bool = True,
+) -> ReplayResult:
+    loop = asyncio.get_running_loop()
+    proto = ScriptedAutopilot(inp, on_rx=live.on_rx if live else None)
+    transport, _ = await loop.create_datagram_endpoint(lambda: proto, remote_addr=(host, port))
+    try:
+        timeline = build_timeline(inp, proto.mav)
+        # Heartbeats until the service answers (it learns our address from the first datagram).
+        deadline = time.monotonic() + wait_service_s
+        hb = timeline[0][1] if timeline and timeline[0][1].get_type() == "HEARTBEAT" else None
+        while not proto.service_seen.is_set():
+            if time.monotonic() > deadline:
+                raise TimeoutError(f"no MAVLink from the service at {host}:{port} within {wait_service_s:.0f} s")
+            if hb is not None:
+                proto.send(hb)
+            proto.send_origin()
+            with contextlib.suppress(TimeoutError):
+                await asyncio.wait_for(proto.service_seen.wait(), 0.25)
+        t_start = timeline[0][0]
+        wall0 = time.monotonic() + 0.05
+        sent_wall: dict[int, float] = {}
+        n = len(timeline)
+        i = 0
+        next_origin_us = t_start
+        last_prog = 0.0
+        last_gps: Any = None
+        last_gps_sent_us = 0
+        gps_interval_us = 200_000
+        while i < n:
+            due_us = t_start + int((time.monotonic() - wall0) * speed * 1e6)
+            if timeline[i][0] > due_us:
+                await asyncio.sleep(min(0.02, (timeline[i][0] - due_us) / 1e6 / speed))
+                continue
+            while i < n and timeline[i][0] <= due_us:
+                t_us, msg = timeline[i]
+                proto.now_us = t_us
+                if msg.get_type() == "GPS_RAW_INT":
+                    last_gps = msg
+                    last_gps_sent_us = t_us
+                proto.send(msg)
+                if msg.get_type() == "HIGHRES_IMU":
+                    sent_wall[t_us] = time.monotonic()
+                    # An autopilot repeats the last GPS fix at the requested rate with the same time_usec.
+                    want = proto.state.interval_requests.get(24)
+                    if want and want > 0:
+                        gps_interval_us = int(want)
+                    if last_gps is not None and t_us - last_gps_sent_us >= gps_interval_us:
+                        proto.send(last_gps)
+                        last_gps_sent_us = t_us
+                i += 1
+            if proto.origin is not None and proto.now_us >= next_origin_us:
+                proto.send_origin()
+                next_origin_us = proto.now_us + 5_000_000
+            if progress and time.monotonic() - last_prog > 5.0 and live is None:
+                last_prog = time.monotonic()
+                print(f"replay {inp.name}: {100.0 * i / n:5.1f}% ({(proto.now_us - t_start) / 1e6:.0f} s sensor time)",
+                      file=sys.stderr, flush=True)
+        await asyncio.sleep(tail_s)
+    finally:
+        transport.close()
+    if live:
+        live.done()
+    est, texts = collect_estimates(proto.received)
+    lat = np.array([r - sent_wall[t] for t, r in zip(est.t_us.tolist(), est.rx_wall_s.tolist(), strict=True)
+                    if t in sent_wall])
+    sc = score(inp, est, latencies_s=lat, statustext=texts)
+    sc.extra["source_set_changes"] = proto.state.source_set_changes
+    sc.extra["interval_requests"] = {str(k): v for k, v in proto.state.interval_requests.items()}
+    sc.extra["bad_datagrams"] = proto.bad_rx
+    sc.extra["speed"] = speed
+    return ReplayResult(inp, est, sc, proto.state, proto.received, proto.raw_rx)
+
+
+def spawn_service(port: int, record_dir: Path, extra: list[str] | None = None) -> subprocess.Popen[bytes]:
+    exe = Path(sys.executable).with_name("companion")
+    cmd = [str(exe) if exe.exists() else sys.executable, *([] if exe.exists() else ["-m", "companion.cli"])]
+    cmd += ["run", "--autopilot", f"udpin:127.0.0.1:{port}", "--record-dir", str(record_dir), *(extra or [])]
+    env = dict(os.environ)
+    env.setdefault("COMPANION_LOG_FORMAT", "json")
+    log = (record_dir / "service.log").open("wb")
+    return subprocess.Popen(cmd, stdout=log, stderr=subprocess.STDOUT, env=env)
+
+
+def stop_service(proc: subprocess.Popen[bytes], timeout_s: float = 5.0) -> int:
+    if proc.poll() is None:
+        proc.send_signal(signal.SIGTERM)
+        try:
+            return proc.wait(timeout_s)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+            proc.wait()
+            return -9
+    return int(proc.returncode)
+
+
+def write_outputs(res: ReplayResult, out_dir: Path, *, plot: bool = True) -> dict[str, Path]:
+    out_dir.mkdir(parents=True, exist_ok=True)
+    stem = res.inp.name.replace("#", "-")
+    paths = {"json": out_dir / f"{stem}.score.json", "csv": out_dir / f"{stem}.estimates.csv",
+             "tlog": out_dir / f"{stem}.service-out.tlog"}
+    paths["json"].write_text(res.score.to_json())
+    write_csv(paths["csv"], res.inp, res.estimates)
+    with paths["tlog"].open("wb") as fh:
+        t_off = time.time() - time.monotonic()
+        for wall, data in res.raw_rx:
+            fh.write(int((wall + t_off) * 1e6).to_bytes(8, "big") + data)
+    if plot:
+        paths["png"] = figure(out_dir / f"{stem}.png", res.inp, res.estimates)
+    return paths
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("source", help="scenario name (sitl/scenarios), scenario TOML, or a real log (.bin/.tlog/.ulg)")
+    g = parser.add_mutually_exclusive_group()
+    g.add_argument("--service", metavar="URL", help="a running service's autopilot link, udp:HOST:PORT")
+    g.add_argument("--spawn", action="store_true", help="start `companion run` on a free loopback port (default)")
+    g.add_argument("--offline", action="store_true", help="feed the service's processing core directly, no sockets")
+    parser.add_argument("--speed", type=float, default=1.0, help="speed-up factor over real time (default 1)")
+    parser.add_argument("--outage", action="append", default=[], metavar="START:DURATION",
+                        help="cut the GNSS of a real log in this window (s, log time); repeatable")
+    parser.add_argument("--seed", type=int, default=1, help="simulation / jamming seed")
+    parser.add_argument("--autopilot", choices=["ardupilot", "px4"], default=None,
+                        help="autopilot the scripted side pretends to be (scenarios; default ardupilot)")
+    parser.add_argument("--out", type=Path, default=Path("out/replay"), help="folder for JSON, CSV, PNG, tlog")
+    parser.add_argument("--no-plot", action="store_true", help="skip the figure")
+    parser.add_argument("--live", action="store_true", help="show a live status line")
+    parser.add_argument("--service-arg", action="append", default=[], help="extra argument for a spawned service")
+
+
+def run(args: argparse.Namespace) -> int:
+    try:
+        outages = [parse_outage(o) for o in args.outage]
+        inp = load_source(args.source, outages_s=outages, seed=args.seed, autopilot=args.autopilot)
+    except (ValueError, FileNotFoundError) as exc:
+        print(f"sitl replay: {exc}", file=sys.stderr)
+        return 2
+    if args.speed <= 0 or not math.isfinite(args.speed):
+        print("sitl replay: --speed must be a positive number", file=sys.stderr)
+        return 2
+    if args.offline:
+        from sitl.offline import run_offline
+
+        res = run_offline(inp)
+        exit_code = 0
+    else:
+        live = LiveStatus(inp) if args.live else None
+        proc = None
+        if args.service:
+            scheme, _, rest = args.service.partition(":")
+            host, _, port_s = rest.rpartition(":")
+            if scheme not in ("udp", "udpout") or not port_s.isdigit():
+                print("sitl replay: --service expects udp:HOST:PORT", file=sys.stderr)
+                return 2
+            host, port = host or "127.0.0.1", int(port_s)
+        else:
+            host, port = "127.0.0.1", free_udp_port()
+            rec_dir = Path(tempfile.mkdtemp(prefix="companion-rec-")) if not args.out else args.out / "record"
+            rec_dir.mkdir(parents=True, exist_ok=True)
+            proc = spawn_service(port, rec_dir, args.service_arg)
+        try:
+            res = asyncio.run(run_online(inp, host, port, speed=args.speed, live=live))
+        except TimeoutError as exc:
+            print(f"sitl replay: {exc}", file=sys.stderr)
+            if proc is not None:
+                stop_service(proc)
+            return 1
+        exit_code = 0
+        if proc is not None:
+            res.service_exit = stop_service(proc)
+            if res.service_exit != 0:
+                print(f"sitl replay: the service exited with {res.service_exit}", file=sys.stderr)
+                exit_code = 1
+    paths = write_outputs(res, args.out, plot=not args.no_plot)
+    print(table(res.score))
+    print()
+    for k, p in paths.items():
+        print(f"{k}: {p}")
+    bad = res.score.nonfinite or res.score.n_estimates == 0
+    return exit_code or (1 if bad else 0)
+
