@@ -1,0 +1,129 @@
+"""The replay harness's own pieces: log jamming, MAVLink encoding of the autopilot side, scoring."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from estimator.geodesy import Origin
+from estimator.types import AttitudeSample, FixType, GnssGeodetic, ImuSample
+from sitl.replay import _mav, build_timeline, gps_raw_int
+from sitl.replay_source import Reference, ReplayInput, jam_reports, parse_outage
+from sitl.scoring import Estimates, score, table
+
+
+def _fix(t_s: float, lat: float = -35.0, hdop: float = 0.9) -> GnssGeodetic:
+    return GnssGeodetic(
+        t_us=int(t_s * 1e6), lat_deg=lat, lon_deg=149.0, alt_m=600.0, vel_ned_mps=np.array([3.0, 4.0, -0.5]),
+        fix_type=FixType.FIX_3D, hdop=hdop, vdop=1.4, h_acc_m=0.8, v_acc_m=1.2, vel_acc_mps=0.2, num_sats=11,
+    )
+
+
+class TestJamReports:
+    """Real GNSS is cut the way a jammed receiver behaves."""
+
+    def test_window_repeats_last_fix_with_no_fix(self) -> None:
+        """Inside the window: NO_FIX, the last good position repeated, DOP large."""
+        reports = [_fix(0.2 * i, lat=-35.0 + 1e-6 * i) for i in range(100)]
+        out = jam_reports(reports, [(10_000_000, 15_000_000)], ramp_s=2.0)
+        inside = [g for g in out if 10_000_000 <= g.t_us < 15_000_000]
+        assert inside and all(g.fix_type == FixType.NO_FIX for g in inside)
+        assert len({g.lat_deg for g in inside}) == 1
+        assert all(g.hdop >= 10 for g in inside)
+        last_before = [g for g in out if g.t_us < 10_000_000][-1]
+        assert inside[0].lat_deg == last_before.lat_deg
+
+    def test_dop_rises_before_and_falls_after(self) -> None:
+        """DOP ramps up in the seconds before the loss and back down after it; far away it is untouched."""
+        reports = [_fix(0.2 * i) for i in range(150)]
+        out = jam_reports(reports, [(10_000_000, 15_000_000)], ramp_s=3.0)
+        by_t = {g.t_us: g for g in out}
+        assert by_t[2_000_000].hdop == pytest.approx(0.9)
+        assert by_t[9_800_000].hdop > by_t[7_400_000].hdop > 0.9
+        assert by_t[15_200_000].hdop > by_t[17_600_000].hdop
+        assert by_t[25_000_000].hdop == pytest.approx(0.9)
+
+    def test_parse_outage_rejects_bad_text(self) -> None:
+        """START:DURATION is checked with a message naming the problem."""
+        assert parse_outage("120:15") == (120.0, 15.0)
+        for bad in ("120", "a:b", "10:-5", "nan:3"):
+            with pytest.raises(ValueError, match="--outage"):
+                parse_outage(bad)
+
+
+class TestAutopilotEncoding:
+    """What the scripted autopilot sends decodes, through pymavlink, to the same values and units."""
+
+    def test_gps_raw_int_units(self) -> None:
+        """lat/lon degE7, alt mm, eph/epv DOPx100, vel cm/s and cog cdeg, accuracies mm."""
+        mav = _mav()
+        msg = gps_raw_int(mav, _fix(12.0))
+        back = _mav().parse_buffer(msg.pack(mav))[0]
+        assert back.time_usec == 12_000_000
+        assert back.lat == -350_000_000 and back.lon == 1_490_000_000 and back.alt == 600_000
+        assert back.eph == 90 and back.epv == 140
+        assert back.vel == 500 and back.cog == pytest.approx(math.degrees(math.atan2(4, 3)) * 100, abs=1)
+        assert back.h_acc == 800 and back.v_acc == 1200 and back.vel_acc == 200
+        assert back.fix_type == 3 and back.satellites_visible == 11
+
+    def test_unknown_dop_is_65535(self) -> None:
+        """NaN DOP goes out as the protocol's 'unknown', never as a number."""
+        mav = _mav()
+        g = GnssGeodetic(1, -35.0, 149.0, 600.0, None, FixType.NO_FIX)
+        back = _mav().parse_buffer(gps_raw_int(mav, g).pack(mav))[0]
+        assert back.eph == 65535 and back.epv == 65535 and back.vel == 65535
+
+    def test_timeline_is_time_ordered_with_heartbeats(self) -> None:
+        """IMU, attitude, GPS, HEARTBEAT and SYSTEM_TIME are merged in time order."""
+        imu = [ImuSample(i * 10_000, np.array([0.0, 0.0, -9.8]), np.zeros(3)) for i in range(300)]
+        att = [AttitudeSample(i * 20_000, np.array([1.0, 0.0, 0.0, 0.0])) for i in range(150)]
+        gnss = [_fix(0.2 * i) for i in range(15)]
+        inp = _input(imu, att, gnss)
+        tl = build_timeline(inp, _mav())
+        times = [t for t, _ in tl]
+        assert times == sorted(times)
+        kinds = [m.get_type() for _, m in tl]
+        assert kinds.count("HIGHRES_IMU") == 300
+        assert kinds.count("ATTITUDE_QUATERNION") == 150
+        assert kinds.count("GPS_RAW_INT") == 15
+        assert kinds.count("HEARTBEAT") == 3 and kinds.count("SYSTEM_TIME") == 3
+
+
+def _input(imu: list[ImuSample], att: list[AttitudeSample], gnss: list[GnssGeodetic]) -> ReplayInput:
+    t = np.arange(0, 3_000_001, 100_000, dtype=np.int64)
+    ref = Reference("truth", t, np.column_stack([t / 1e6, np.zeros(len(t)), np.zeros(len(t))]), None)
+    return ReplayInput("unit", imu, att, gnss, Origin.from_deg(-35, 149, 600), "ardupilot", ref, [(1_000_000, 2_000_000)])
+
+
+class TestScoring:
+    """Outage metrics are computed from the estimates against the reference."""
+
+    def test_outage_rms_max_end_and_gap(self) -> None:
+        """A known 1 m east offset in the outage and none outside gives RMS = max = end = 1 m."""
+        imu = [ImuSample(0, np.zeros(3), np.zeros(3)), ImuSample(3_000_000, np.zeros(3), np.zeros(3))]
+        inp = _input(imu, [], [])
+        t = np.arange(0, 3_000_000, 50_000, dtype=np.int64)
+        pos = np.column_stack([t / 1e6, np.zeros(len(t)), np.zeros(len(t))])
+        inside = (t >= 1_000_000) & (t < 2_000_000)
+        pos[inside, 1] = 1.0
+        est = Estimates(t, pos, np.full(len(t), 0.5), np.zeros(len(t), np.int64), t / 1e6)
+        s = score(inp, est)
+        o = s.outages[0]
+        assert o.h_rms_m == pytest.approx(1.0) and o.h_max_m == pytest.approx(1.0) and o.h_end_m == pytest.approx(1.0)
+        assert o.max_gap_s == pytest.approx(0.05)
+        assert o.reconverge_s == pytest.approx(0.0)
+        assert s.output_rate_hz == pytest.approx(20.0, rel=0.02)
+        assert s.nonfinite == 0 and s.out_of_time_base == 0
+        assert "| 1 |" in table(s)
+
+    def test_nan_and_out_of_base_are_counted(self) -> None:
+        """Non-finite estimates and stamps outside the IMU span are counted, not hidden."""
+        imu = [ImuSample(0, np.zeros(3), np.zeros(3)), ImuSample(3_000_000, np.zeros(3), np.zeros(3))]
+        inp = _input(imu, [], [])
+        t = np.array([0, 100_000, 9_000_000], dtype=np.int64)
+        pos = np.array([[0.0, 0, 0], [np.nan, 0, 0], [0.0, 0, 0]])
+        s = score(inp, Estimates(t, pos, np.zeros(3), np.zeros(3, np.int64), np.zeros(3)))
+        assert s.nonfinite == 1
+        assert s.out_of_time_base == 1
