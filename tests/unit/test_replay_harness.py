@@ -94,7 +94,8 @@ class TestAutopilotEncoding:
 def _input(imu: list[ImuSample], att: list[AttitudeSample], gnss: list[GnssGeodetic]) -> ReplayInput:
     t = np.arange(0, 3_000_001, 100_000, dtype=np.int64)
     ref = Reference("truth", t, np.column_stack([t / 1e6, np.zeros(len(t)), np.zeros(len(t))]), None)
-    return ReplayInput("unit", imu, att, gnss, Origin.from_deg(-35, 149, 600), "ardupilot", ref, [(1_000_000, 2_000_000)])
+    origin = Origin.from_deg(-35, 149, 600)
+    return ReplayInput("unit", imu, att, gnss, origin, "ardupilot", ref, [(1_000_000, 2_000_000)])
 
 
 class TestScoring:
