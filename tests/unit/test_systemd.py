@@ -1,0 +1,115 @@
+"""The systemd unit: it verifies, it carries the hardening we promise, and numpy survives MDWE."""
+
+from __future__ import annotations
+
+import shutil
+import subprocess
+import sys
+import textwrap
+from pathlib import Path
+
+import pytest
+
+ROOT = Path(__file__).resolve().parents[2]
+UNIT = ROOT / "systemd" / "companion.service"
+
+
+def _unit() -> dict[str, list[str]]:
+    """Directives of the [Service] section, repeated keys kept in order."""
+    values: dict[str, list[str]] = {}
+    section = ""
+    for line in UNIT.read_text().splitlines():
+        line = line.strip()
+        if not line or line.startswith("#"):
+            continue
+        if line.startswith("["):
+            section = line.strip("[]")
+            continue
+        key, _, value = line.partition("=")
+        values.setdefault(f"{section}.{key}", []).append(value)
+    return values
+
+
+class TestUnitFile:
+    """systemd/companion.service as an operator expects it."""
+
+    @pytest.mark.skipif(shutil.which("systemd-analyze") is None, reason="systemd-analyze is not installed here")
+    def test_systemd_analyze_verify(self, tmp_path: Path) -> None:
+        """`systemd-analyze verify` accepts the unit (ExecStart pointed at this checkout's entry point)."""
+        exe = Path(sys.executable).with_name("companion")
+        assert exe.exists(), "the project's .venv/bin/companion entry point"
+        unit = tmp_path / "companion.service"
+        unit.write_text(UNIT.read_text().replace("/opt/companion/venv/bin/companion", str(exe)))
+        res = subprocess.run(["systemd-analyze", "verify", str(unit)], capture_output=True, text=True, timeout=60)
+        complaints = [ln for ln in (res.stdout + res.stderr).splitlines() if "companion.service" in ln]
+        assert res.returncode == 0, res.stdout + res.stderr
+        assert complaints == []
+
+    def test_notify_watchdog_and_restart_policy(self) -> None:
+        """Type=notify with a watchdog, restart on failure, and a start-limit policy."""
+        u = _unit()
+        assert u["Service.Type"] == ["notify"]
+        assert float(u["Service.WatchdogSec"][0]) > 0
+        assert u["Service.Restart"] == ["on-failure"]
+        assert int(u["Unit.StartLimitBurst"][0]) > 0 and int(u["Unit.StartLimitIntervalSec"][0]) > 0
+
+    def test_hardening(self) -> None:
+        """Unprivileged user with serial access, read-only system, one writable folder, no capabilities."""
+        u = _unit()
+        assert u["Service.User"] == ["companion"] and u["Service.SupplementaryGroups"] == ["dialout"]
+        for key in ("NoNewPrivileges", "ProtectHome", "PrivateTmp", "MemoryDenyWriteExecute"):
+            assert u[f"Service.{key}"] == ["yes"], key
+        assert u["Service.ProtectSystem"] == ["strict"]
+        assert u["Service.ReadWritePaths"] == ["/var/lib/companion"]
+        assert u["Service.CapabilityBoundingSet"] == [""]
+        assert set(u["Service.RestrictAddressFamilies"][0].split()) == {"AF_UNIX", "AF_INET", "AF_INET6"}
+        assert "@system-service" in u["Service.SystemCallFilter"]
+        assert "/etc/companion/companion.toml" in u["Service.ExecStart"][0]
+
+    def test_install_script_is_valid_shell(self) -> None:
+        """systemd/install.sh parses and documents install and uninstall."""
+        script = ROOT / "systemd" / "install.sh"
+        assert subprocess.run(["bash", "-n", str(script)], timeout=10).returncode == 0
+        text = script.read_text()
+        assert "--uninstall" in text and "useradd" in text and "dialout" in text
+
+
+MDWE_PROBE = textwrap.dedent(
+    """
+    import ctypes, sys
+    libc = ctypes.CDLL(None, use_errno=True)
+    PR_SET_MDWE, PR_MDWE_REFUSE_EXEC_GAIN = 65, 1
+    if libc.prctl(PR_SET_MDWE, PR_MDWE_REFUSE_EXEC_GAIN, 0, 0, 0) != 0:
+        print("unsupported"); sys.exit(3)
+    import mmap
+    try:  # the kernel now refuses writable+executable mappings, as MemoryDenyWriteExecute=yes does
+        mmap.mmap(-1, 4096, prot=mmap.PROT_READ | mmap.PROT_WRITE | mmap.PROT_EXEC)
+        print("not enforced"); sys.exit(4)
+    except PermissionError:
+        pass
+    import numpy as np, scipy.linalg
+    a = np.random.default_rng(0).standard_normal((19, 19)); p = a @ a.T + 19 * np.eye(19)
+    scipy.linalg.cho_solve(scipy.linalg.cho_factor(p, lower=True), np.ones(19))
+    import companion.cli, estimator
+    try:
+        from estimator.filter import NavFilter, FilterConfig
+    except ImportError:
+        print("ok numpy-only"); sys.exit(0)
+    from estimator.types import ImuSample
+    f = NavFilter(FilterConfig())
+    f.initialize(0, np.zeros(3), np.zeros(3), np.array([1.0, 0, 0, 0]))
+    for k in range(1, 200):
+        f.predict(ImuSample(k * 10_000, np.array([0.0, 0.0, -9.80665]), np.zeros(3)))
+    assert np.all(np.isfinite(f.state().pos_ned_m))
+    print("ok")
+    """
+)
+
+
+def test_numpy_scipy_and_filter_run_under_memory_deny_write_execute() -> None:
+    """MemoryDenyWriteExecute=yes holds: under PR_SET_MDWE the numerics import and the filter runs."""
+    res = subprocess.run([sys.executable, "-c", MDWE_PROBE], capture_output=True, text=True, timeout=120, cwd=ROOT)
+    if res.returncode == 3:
+        pytest.skip("this kernel has no PR_SET_MDWE (Linux < 6.3); cannot emulate MemoryDenyWriteExecute")
+    assert res.returncode == 0, res.stdout + res.stderr
+    assert res.stdout.strip().startswith("ok")
