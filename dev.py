@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import hashlib
 import os
+import shutil
 import subprocess
 import sys
 import venv
@@ -42,6 +43,15 @@ def ensure_venv(extras: str) -> None:
     STAMP.write_text(digest)
 
 
+def ensure_test_tools() -> None:
+    """The unit-file test needs `systemd-analyze`; install Debian's systemd package if it is missing."""
+    if shutil.which("systemd-analyze") or not shutil.which("apt-get") or os.geteuid() != 0:
+        return
+    env = dict(os.environ, DEBIAN_FRONTEND="noninteractive")
+    print("+ apt-get install systemd (for systemd-analyze verify)", flush=True)
+    subprocess.run(["apt-get", "install", "-y", "-q", "--no-install-recommends", "systemd"], env=env, check=False)
+
+
 def main(argv: list[str]) -> int:
     if not argv or argv[0] not in {"demo", "test", "setup"}:
         print(__doc__)
@@ -52,6 +62,7 @@ def main(argv: list[str]) -> int:
         return 0
     if job == "demo":
         return subprocess.call([str(BIN / "companion"), "demo", *rest], cwd=ROOT)
+    ensure_test_tools()
     _run(BIN / "ruff", "check", ".")
     _run(BIN / "mypy", "companion", "estimator", "sitl", "tests")
     return subprocess.call([str(BIN / "python"), "-m", "pytest", *rest], cwd=ROOT)
