@@ -1,0 +1,402 @@
+"""The service's configuration: a schema written as data, a TOML loader that validates it.
+
+Every key is one :class:`Key` in :data:`SCHEMA` (section, name, type, default, unit, range,
+description), so ``companion config --print-default``, ``--markdown`` (the table of
+docs/configuration.md) and the MAVLink parameter protocol (keys with a ``param`` name) are all
+generated from the same list. A config file is TOML with one table per section::
+
+    [outage]
+    dop_threshold = 4.0
+
+Unknown sections or keys are errors; a wrong type or an out-of-range value is an error that names
+the key, the value and what was expected (:class:`ConfigError`).
+"""
+
+from __future__ import annotations
+
+import math
+import tomllib
+from collections.abc import Callable, Iterable, Mapping
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+Value = bool | int | float | str
+
+
+class ConfigError(ValueError):
+    """A configuration value is missing, unknown, of the wrong type or out of range."""
+
+
+@dataclass(frozen=True, slots=True)
+class Key:
+    """One configuration key: the schema of the service is a list of these."""
+
+    section: str
+    name: str
+    type: type  # bool, int, float or str
+    default: Value
+    unit: str
+    description: str
+    min: float | None = None
+    max: float | None = None
+    choices: tuple[str, ...] = ()
+    param: str = ""  # MAVLink parameter id (<= 16 chars) when tunable live from a GCS
+
+    @property
+    def path(self) -> str:
+        return f"{self.section}.{self.name}"
+
+    def expectation(self) -> str:
+        """What a valid value looks like, in words (used in error messages and docs)."""
+        if self.choices:
+            return "one of " + ", ".join(repr(c) for c in self.choices)
+        kind = {bool: "a boolean", int: "an integer", float: "a number", str: "a string"}[self.type]
+        if self.min is not None and self.max is not None:
+            return f"{kind} in [{_fmt(self.min)}, {_fmt(self.max)}]"
+        if self.min is not None:
+            return f"{kind} >= {_fmt(self.min)}"
+        if self.max is not None:
+            return f"{kind} <= {_fmt(self.max)}"
+        return kind
+
+    def validate(self, value: object) -> Value:
+        """The value converted to this key's type, or :class:`ConfigError` naming key, value, expectation."""
+        bad = ConfigError(f"{self.path} = {value!r}: expected {self.expectation()}")
+        if self.type is bool:
+            if not isinstance(value, bool):
+                raise bad
+            return value
+        if self.type is int:
+            if isinstance(value, bool) or not isinstance(value, int):
+                if isinstance(value, float) and value.is_integer():
+                    value = int(value)
+                else:
+                    raise bad
+        elif self.type is float:
+            if isinstance(value, bool) or not isinstance(value, int | float):
+                raise bad
+            value = float(value)
+            if not math.isfinite(value):
+                raise bad
+        elif self.type is str:
+            if not isinstance(value, str):
+                raise bad
+            if self.choices and value not in self.choices:
+                raise bad
+            return value
+        assert isinstance(value, int | float)
+        if (self.min is not None and value < self.min) or (self.max is not None and value > self.max):
+            raise bad
+        return value
+
+    def parse_text(self, text: str) -> Value:
+        """A value given as text on the command line (``--set section.key=value``)."""
+        if self.type is bool:
+            low = text.strip().lower()
+            if low in ("1", "true", "yes", "on"):
+                return True
+            if low in ("0", "false", "no", "off"):
+                return False
+            raise ConfigError(f"{self.path} = {text!r}: expected {self.expectation()}")
+        if self.type in (int, float):
+            try:
+                num: float | int = int(text) if self.type is int else float(text)
+            except ValueError:
+                raise ConfigError(f"{self.path} = {text!r}: expected {self.expectation()}") from None
+            return self.validate(num)
+        return self.validate(text)
+
+
+def _fmt(x: float) -> str:
+    return str(int(x)) if float(x).is_integer() else repr(x)
+
+
+_IMU_MESSAGES = ("auto", "HIGHRES_IMU", "SCALED_IMU", "SCALED_IMU2", "SCALED_IMU3", "RAW_IMU")
+_ATT_MESSAGES = ("auto", "ATTITUDE_QUATERNION", "ATTITUDE")
+
+SCHEMA: tuple[Key, ...] = (
+    # --- links -------------------------------------------------------------------------------
+    Key("link", "autopilot", str, "udpin:0.0.0.0:14550", "",
+        "autopilot link: udpin:ADDR:PORT, udpout:ADDR:PORT, tcp:ADDR:PORT, tcpin:ADDR:PORT or DEVICE[:BAUD]"),
+    Key("link", "gcs", str, "", "", "optional ground-station link (same forms); empty = none"),
+    Key("link", "reconnect_min_s", float, 0.5, "s", "first reconnect delay after a link drops", 0.05, 60),
+    Key("link", "reconnect_max_s", float, 8.0, "s", "longest reconnect delay (exponential backoff)", 0.1, 600),
+    Key("link", "queue_size", int, 2048, "messages", "bounded input queue; when full the oldest is dropped",
+        16, 1_000_000),
+    # --- identity ----------------------------------------------------------------------------
+    Key("mavlink", "sysid", int, 0, "", "system id to send as; 0 = the autopilot's (learned from it)", 0, 254),
+    Key("mavlink", "compid", int, 197, "", "the companion's component id (197 VISUAL_INERTIAL_ODOMETRY)",
+        1, 254),
+    Key("mavlink", "autopilot_compid", int, 1, "", "component id of the autopilot", 1, 254),
+    Key("mavlink", "heartbeat_hz", float, 1.0, "Hz", "HEARTBEAT rate of the companion component", 0.2, 10),
+    Key("mavlink", "diagnostics_hz", float, 1.0, "Hz", "NAMED_VALUE_FLOAT diagnostics rate (0 = off)", 0, 50),
+    # --- inputs ------------------------------------------------------------------------------
+    Key("inputs", "imu", str, "mavlink", "", "IMU source: mavlink, or mti:DEV[:BAUD] (direct Xsens)"),
+    Key("inputs", "gps", str, "mavlink", "",
+        "GNSS source: mavlink, or novatel:DEV[:BAUD] / nmea:DEV[:BAUD] (direct receiver)"),
+    Key("inputs", "imu_message", str, "auto", "", "IMU message to use (auto = best one streaming)",
+        choices=_IMU_MESSAGES),
+    Key("inputs", "attitude_message", str, "auto", "", "attitude message to use (auto = best one streaming)",
+        choices=_ATT_MESSAGES),
+    Key("inputs", "gps_instance", int, 1, "", "1 = GPS_RAW_INT, 2 = GPS2_RAW", 1, 2),
+    Key("inputs", "imu_rate_hz", float, 100.0, "Hz", "IMU rate requested (MAV_CMD_SET_MESSAGE_INTERVAL)",
+        1, 1000),
+    Key("inputs", "attitude_rate_hz", float, 25.0, "Hz", "attitude rate requested", 1, 400),
+    Key("inputs", "gps_rate_hz", float, 10.0, "Hz", "GPS_RAW_INT rate requested (fixes are de-duplicated)",
+        1, 50),
+    Key("inputs", "request_streams", bool, True, "", "ask the autopilot for the streams at start and when they stop"),
+    Key("inputs", "imu_timeout_s", float, 0.5, "s", "IMU silence (host time) after which estimates stop",
+        0.05, 10, param="NAV_IMU_TOUT"),
+    Key("inputs", "stream_timeout_s", float, 2.0, "s", "silence after which a stream is requested again", 0.2, 60),
+    Key("inputs", "max_imu_gap_s", float, 1.0, "s",
+        "IMU gap (sensor time) over which the filter is re-initialised instead of predicting across it",
+        0.05, 60),
+    # --- frames ------------------------------------------------------------------------------
+    Key("frames", "convention", str, "auto", "",
+        "local-frame convention: auto (ardupilot for ArduPilot, wgs84 otherwise), ardupilot, wgs84",
+        choices=("auto", "ardupilot", "wgs84")),
+    Key("frames", "origin_wait_s", float, 3.0, "s",
+        "after the first good fix, wait this long (sensor time) for GPS_GLOBAL_ORIGIN before setting one",
+        0, 120),
+    Key("frames", "set_origin", bool, True, "", "send SET_GPS_GLOBAL_ORIGIN from the first good fix if none"),
+    Key("frames", "lever_arm_x_m", float, 0.0, "m", "GNSS antenna position in the body frame, forward",
+        -10, 10, param="NAV_LEVER_X"),
+    Key("frames", "lever_arm_y_m", float, 0.0, "m", "GNSS antenna position in the body frame, right",
+        -10, 10, param="NAV_LEVER_Y"),
+    Key("frames", "lever_arm_z_m", float, 0.0, "m", "GNSS antenna position in the body frame, down",
+        -10, 10, param="NAV_LEVER_Z"),
+    # --- filter ------------------------------------------------------------------------------
+    Key("filter", "preset", str, "default", "", "estimator configuration: default, paper or benchmark",
+        choices=("default", "paper", "benchmark")),
+    Key("filter", "gnss_pos_noise_m", float, 0.0, "m",
+        "GNSS position noise (1 sigma) in normal mode; 0 = the preset's value", 0, 100, param="NAV_GPS_PNSE"),
+    Key("filter", "gnss_vel_noise_mps", float, 0.0, "m/s",
+        "GNSS velocity noise (1 sigma) in normal mode; 0 = the preset's value", 0, 20, param="NAV_GPS_VNSE"),
+    Key("filter", "outage_pos_noise_m", float, 0.0, "m",
+        "GNSS position noise in the outage set of eq. (25); 0 = the preset's value", 0, 10000,
+        param="NAV_OUT_PNSE"),
+    Key("filter", "accel_noise_mps2", float, 0.0, "m/s^2", "accelerometer white noise (1 sigma); 0 = preset",
+        0, 10, param="NAV_ACC_NSE"),
+    Key("filter", "gyro_noise_radps", float, 0.0, "rad/s", "gyro white noise (1 sigma); 0 = preset",
+        0, 1, param="NAV_GYR_NSE"),
+    Key("filter", "attitude_noise_rad", float, 0.0, "rad",
+        "autopilot attitude measurement noise (1 sigma); 0 = preset", 0, 1, param="NAV_ATT_NSE"),
+    Key("filter", "fuse_attitude", bool, True, "", "fuse the autopilot's ATTITUDE(_QUATERNION) as y^q"),
+    Key("filter", "fuse_gps_velocity", bool, True, "",
+        "fuse the GNSS horizontal velocity (vel/cog); vertical velocity is never fused from GPS_RAW_INT"),
+    # --- outage detection --------------------------------------------------------------------
+    Key("outage", "dop_threshold", float, 5.0, "", "norm(HDOP, VDOP) at or above which GNSS is out (eq. 25)",
+        0.5, 100, param="NAV_DOP_THRESH"),
+    Key("outage", "min_fix_type", int, 3, "", "lowest acceptable GPS_FIX_TYPE (3 = 3D)", 2, 6),
+    Key("outage", "min_satellites", int, 4, "", "fewest satellites accepted (unknown count is accepted)",
+        0, 40, param="NAV_MIN_SATS"),
+    Key("outage", "max_h_acc_m", float, 10.0, "m", "largest reported horizontal accuracy accepted",
+        0.1, 1000, param="NAV_MAX_HACC"),
+    Key("outage", "max_v_acc_m", float, 20.0, "m", "largest reported vertical accuracy accepted",
+        0.1, 1000, param="NAV_MAX_VACC"),
+    Key("outage", "max_vel_acc_mps", float, 3.0, "m/s", "largest reported speed accuracy accepted",
+        0.05, 100, param="NAV_MAX_VELACC"),
+    Key("outage", "gps_timeout_s", float, 1.0, "s", "no new fix for this long (sensor time) = outage",
+        0.1, 60, param="NAV_GPS_TOUT"),
+    Key("outage", "gate_probability", float, 0.9999, "",
+        "chi-square gate on the GNSS innovations (probability of a consistent fix passing)", 0.5, 0.9999999),
+    Key("outage", "gate_failures", int, 5, "fixes", "consecutive gate failures that declare an outage",
+        1, 1000, param="NAV_GATE_FAILS"),
+    Key("outage", "recover_s", float, 5.0, "s", "consistent gated fixes needed before GNSS is trusted again",
+        0, 600, param="NAV_RECOVER_S"),
+    Key("outage", "jump_after_s", float, 8.0, "s",
+        "good-quality fixes that keep failing the gate this long are taken with a position reset",
+        0.5, 600, param="NAV_JUMP_S"),
+    # --- outputs -----------------------------------------------------------------------------
+    Key("output", "rate_hz", float, 30.0, "Hz", "estimate rate (sensor time), up to the IMU rate", 1, 1000,
+        param="NAV_OUT_RATE"),
+    Key("output", "vision_position", bool, True, "", "send VISION_POSITION_ESTIMATE"),
+    Key("output", "vision_speed", bool, True, "", "send VISION_SPEED_ESTIMATE"),
+    Key("output", "odometry", bool, False, "",
+        "send ODOMETRY (ArduPilot: LOCAL_FRD/BODY_FRD; PX4: LOCAL_NED/BODY_FRD)"),
+    Key("output", "attitude_sigma_floor_rad", float, 0.01, "rad",
+        "smallest attitude sigma written into the covariance (keeps it finite and positive)", 0, 3),
+    Key("output", "jump_reset_m", float, 5.0, "m",
+        "a position step larger than this between two estimates increments reset_counter", 0.1, 10000),
+    # --- EKF source-set switching ------------------------------------------------------------
+    Key("ekf_source", "switch", str, "auto", "",
+        "send MAV_CMD_SET_EKF_SOURCE_SET on outage entry/exit: auto (when ArduPilot), on, off",
+        choices=("auto", "on", "off")),
+    Key("ekf_source", "outage_set", int, 2, "", "source set with external navigation (EK3_SRCn_*)", 1, 3),
+    Key("ekf_source", "normal_set", int, 1, "", "source set with GPS", 1, 3),
+    Key("ekf_source", "guard_s", float, 3.0, "s", "GNSS trusted this long again before switching back",
+        0, 600, param="NAV_SRC_GUARD"),
+    Key("ekf_source", "ack_timeout_s", float, 1.0, "s", "wait for COMMAND_ACK before retrying", 0.05, 30),
+    Key("ekf_source", "retries", int, 5, "", "retries of an unacknowledged or refused command", 0, 100),
+    # --- recorder ----------------------------------------------------------------------------
+    Key("recorder", "enabled", bool, True, "", "write every MAVLink message in and out to a .tlog"),
+    Key("recorder", "folder", str, "records", "", "folder of the .tlog files (created if missing)"),
+    Key("recorder", "max_file_mb", float, 64.0, "MiB", "rotate the .tlog at this size", 0.01, 100_000),
+    Key("recorder", "max_files", int, 50, "files", "oldest .tlog files beyond this count are deleted (0 = keep all)",
+        0, 100_000),
+    # --- logging -----------------------------------------------------------------------------
+    Key("log", "level", str, "info", "", "log level", choices=("debug", "info", "warning", "error")),
+    Key("log", "format", str, "auto", "", "auto (console on a terminal, JSON lines otherwise), console, json",
+        choices=("auto", "console", "json")),
+)
+
+KEYS: dict[str, Key] = {k.path: k for k in SCHEMA}
+PARAM_KEYS: dict[str, Key] = {k.param: k for k in SCHEMA if k.param}
+SECTIONS: tuple[str, ...] = tuple(dict.fromkeys(k.section for k in SCHEMA))
+
+assert all(len(p) <= 16 for p in PARAM_KEYS), "MAVLink param ids are at most 16 characters"
+
+
+class Config:
+    """Validated configuration values, read as ``cfg["outage.dop_threshold"]`` or ``cfg.get(...)``.
+
+    Values can be changed live (``set``), validated against the schema; listeners registered with
+    ``on_change`` are called with the key path after each change.
+    """
+
+    def __init__(self, values: Mapping[str, Value] | None = None) -> None:
+        self._values: dict[str, Value] = {k.path: k.default for k in SCHEMA}
+        self._listeners: list[Callable[[str], None]] = []
+        for path, value in (values or {}).items():
+            self.set(path, value, notify=False)
+
+    def __getitem__(self, path: str) -> Any:
+        return self._values[path]
+
+    def get(self, path: str) -> Any:
+        return self._values[path]
+
+    def set(self, path: str, value: object, *, notify: bool = True) -> Value:
+        key = KEYS.get(path)
+        if key is None:
+            raise ConfigError(f"{path}: unknown key (see `companion config --print-default`)")
+        self._values[path] = key.validate(value)
+        if notify:
+            for cb in list(self._listeners):
+                cb(path)
+        return self._values[path]
+
+    def on_change(self, cb: Callable[[str], None]) -> None:
+        self._listeners.append(cb)
+
+    def as_dict(self) -> dict[str, Value]:
+        return dict(self._values)
+
+
+def load_toml(path: str | Path) -> dict[str, Value]:
+    """Flat ``{"section.key": value}`` from a TOML file, validated; :class:`ConfigError` on any problem."""
+    p = Path(path)
+    try:
+        data = tomllib.loads(p.read_text(encoding="utf-8"))
+    except FileNotFoundError:
+        raise ConfigError(f"config file {p}: not found") from None
+    except (OSError, UnicodeDecodeError) as exc:
+        raise ConfigError(f"config file {p}: cannot read: {exc}") from None
+    except tomllib.TOMLDecodeError as exc:
+        raise ConfigError(f"config file {p}: invalid TOML: {exc}") from None
+    return flatten(data, where=str(p))
+
+
+def flatten(data: Mapping[str, object], *, where: str = "config") -> dict[str, Value]:
+    out: dict[str, Value] = {}
+    for section, table in data.items():
+        if section not in SECTIONS:
+            raise ConfigError(f"{where}: [{section}]: unknown section (known: {', '.join(SECTIONS)})")
+        if not isinstance(table, Mapping):
+            raise ConfigError(f"{where}: {section} = {table!r}: expected a table [{section}]")
+        for name, value in table.items():
+            path = f"{section}.{name}"
+            key = KEYS.get(path)
+            if key is None:
+                known = ", ".join(k.name for k in SCHEMA if k.section == section)
+                raise ConfigError(f"{where}: {path}: unknown key (known in [{section}]: {known})")
+            out[path] = key.validate(value)
+    return out
+
+
+def build_config(
+    file: str | Path | None = None,
+    overrides: Mapping[str, object] | None = None,
+    sets: Iterable[str] = (),
+) -> Config:
+    """Defaults, then the file, then ``--set section.key=value`` texts, then explicit overrides."""
+    values: dict[str, Value] = {}
+    if file:
+        values.update(load_toml(file))
+    for text in sets:
+        path, sep, raw = text.partition("=")
+        path = path.strip()
+        if not sep:
+            raise ConfigError(f"--set {text!r}: expected section.key=value")
+        key = KEYS.get(path)
+        if key is None:
+            raise ConfigError(f"--set {path}: unknown key (see `companion config --print-default`)")
+        values[path] = key.parse_text(raw)
+    for path, value in (overrides or {}).items():
+        if value is None:
+            continue
+        key = KEYS.get(path)
+        if key is None:
+            raise ConfigError(f"{path}: unknown key")
+        values[path] = key.validate(value)
+    cfg = Config(values)
+    _cross_check(cfg)
+    return cfg
+
+
+def _cross_check(cfg: Config) -> None:
+    if cfg["link.reconnect_max_s"] < cfg["link.reconnect_min_s"]:
+        raise ConfigError(
+            f"link.reconnect_max_s = {cfg['link.reconnect_max_s']!r}: expected >= link.reconnect_min_s "
+            f"({cfg['link.reconnect_min_s']!r})"
+        )
+    if cfg["ekf_source.outage_set"] == cfg["ekf_source.normal_set"]:
+        raise ConfigError(
+            f"ekf_source.outage_set = {cfg['ekf_source.outage_set']!r}: expected a set other than "
+            f"ekf_source.normal_set ({cfg['ekf_source.normal_set']!r})"
+        )
+    if not str(cfg["link.autopilot"]).strip():
+        raise ConfigError("link.autopilot = '': expected a link URL")
+
+
+def _toml_value(v: Value) -> str:
+    if isinstance(v, bool):
+        return "true" if v else "false"
+    if isinstance(v, str):
+        return '"' + v.replace("\\", "\\\\").replace('"', '\\"') + '"'
+    return repr(v)
+
+
+def default_toml() -> str:
+    """A complete config file with every key at its default, unit and meaning in a comment."""
+    lines = ["# companion configuration: every key with its default (companion config --print-default)"]
+    for section in SECTIONS:
+        lines.append("")
+        lines.append(f"[{section}]")
+        for k in SCHEMA:
+            if k.section != section:
+                continue
+            unit = f" [{k.unit}]" if k.unit else ""
+            extra = f"; {k.expectation()}"
+            if k.param:
+                extra += f"; MAVLink param {k.param}"
+            lines.append(f"# {k.description}{unit}{extra}")
+            lines.append(f"{k.name} = {_toml_value(k.default)}")
+    return "\n".join(lines) + "\n"
+
+
+def markdown_table() -> str:
+    """The configuration reference table for docs/configuration.md, generated from :data:`SCHEMA`."""
+    rows = [
+        "| key | default | unit | valid values | MAVLink param | meaning |",
+        "|---|---|---|---|---|---|",
+    ]
+    for k in SCHEMA:
+        default = _toml_value(k.default)
+        desc = k.description.replace("|", "\\|")
+        rows.append(
+            f"| `{k.path}` | `{default}` | {k.unit} | {k.expectation()} | {('`' + k.param + '`') if k.param else ''} "
+            f"| {desc} |"
+        )
+    return "\n".join(rows) + "\n"

@@ -1,0 +1,76 @@
+"""Flight recorder: every MAVLink packet in and out, in a .tlog that pymavlink reads.
+
+Format (MAVProxy/pymavlink telemetry log): for each packet, 8 bytes big-endian UNIX time in
+microseconds (the receive or send time), then the raw packet as on the wire. Files are named
+``companion-YYYYmmdd-HHMMSS-NNN.tlog`` in the configured folder and rotated at ``max_bytes``; the
+oldest files beyond ``max_files`` are deleted. :meth:`Recorder.flush` is called at least once a second
+by the service (and on close), so a crash loses at most about a second.
+"""
+
+from __future__ import annotations
+
+import struct
+import time
+from pathlib import Path
+from typing import BinaryIO
+
+_HDR = struct.Struct(">Q")
+
+
+class Recorder:
+    def __init__(self, folder: str | Path, max_bytes: int = 64 << 20, max_files: int = 0) -> None:
+        self.folder = Path(folder)
+        self.max_bytes = max(1024, int(max_bytes))
+        self.max_files = max_files
+        self.folder.mkdir(parents=True, exist_ok=True)
+        self._file: BinaryIO | None = None
+        self._size = 0
+        self._serial = 0
+        self.packets = 0
+        self.bytes = 0
+        self.files: list[Path] = []
+        self._stamp = time.strftime("%Y%m%d-%H%M%S", time.gmtime())
+        self._open()
+
+    @property
+    def path(self) -> Path | None:
+        return self.files[-1] if self.files else None
+
+    def _open(self) -> None:
+        while True:
+            p = self.folder / f"companion-{self._stamp}-{self._serial:03d}.tlog"
+            self._serial += 1
+            if not p.exists():
+                break
+        self._file = open(p, "wb")  # noqa: SIM115 - kept open across calls, closed in close()
+        self._size = 0
+        self.files.append(p)
+        if self.max_files > 0:
+            existing = sorted(self.folder.glob("companion-*.tlog"), key=lambda q: q.stat().st_mtime)
+            for old in existing[: max(0, len(existing) - self.max_files)]:
+                if old != p:
+                    old.unlink(missing_ok=True)
+
+    def write(self, packet: bytes, unix_us: int | None = None) -> None:
+        if self._file is None:
+            return
+        t = time.time_ns() // 1000 if unix_us is None else unix_us
+        self._file.write(_HDR.pack(t))
+        self._file.write(packet)
+        n = _HDR.size + len(packet)
+        self._size += n
+        self.bytes += n
+        self.packets += 1
+        if self._size >= self.max_bytes:
+            self._file.close()
+            self._open()
+
+    def flush(self) -> None:
+        if self._file is not None:
+            self._file.flush()
+
+    def close(self) -> None:
+        if self._file is not None:
+            self._file.flush()
+            self._file.close()
+            self._file = None
