@@ -69,7 +69,7 @@ install -d -m 0755 "$CONF_DIR"
 install -d -m 0750 -o companion -g companion "$STATE_DIR"
 if [ ! -e "$CONF_DIR/companion.toml" ]; then
   "$PREFIX/venv/bin/companion" config --print-default > "$CONF_DIR/companion.toml"
-  sed -i "s|^record_dir *=.*|record_dir = \"$STATE_DIR\"|" "$CONF_DIR/companion.toml"
+  sed -i "s|^folder *=.*|folder = \"$STATE_DIR\"|" "$CONF_DIR/companion.toml"  # [recorder] folder
   chmod 0644 "$CONF_DIR/companion.toml"
 fi
 "$PREFIX/venv/bin/companion" config --check "$CONF_DIR/companion.toml"
