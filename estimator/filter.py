@@ -1,0 +1,718 @@
+"""NavFilter: the GNSS-outage-robust UKF of Lau, Liu & Lin, with the paper's contributions as switches.
+
+``FilterConfig()`` is the product default (PPS + AWNB + DOP switching, additive-noise UKF, reported
+GNSS accuracies used for R, no fusion while in outage); ``FilterConfig.paper()`` the paper as
+published (augmented UKF, fixed eq. (25) covariance sets, GNSS fused with the outage set during an
+outage); ``FilterConfig.benchmark()`` van der Merwe's SPKF [12] (random-walk biases only, fixed
+covariances, GNSS fused as reported). See docs/estimator.md for the equation map and the
+interpretations taken.
+
+Bad input never raises and never corrupts the state: it is rejected and counted
+(``rejected_imu``, ``rejected_gnss``, ``rejected_attitude``, ``imu_gaps``; the last reason in
+``last_rejection``). A failed covariance factorisation raises :class:`FilterFault` with the state
+left as it was before the call.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from estimator import model as M
+from estimator.geodesy import EARTH_RATE_RADPS, WGS84_A_M, gravity_mps2
+from estimator.quaternion import euler_cov_from_rotvec_cov, rotvec_cov_from_quat_cov
+from estimator.types import (
+    AttitudeSample,
+    FixType,
+    FloatArray,
+    FusionReport,
+    GnssFix,
+    ImuSample,
+    Mode,
+    NavState,
+)
+from estimator.ukf import (
+    FilterFault,
+    SigmaPoints,
+    UpdateResult,
+    predict_additive,
+    predict_augmented,
+    update_additive,
+    update_augmented,
+)
+
+__all__ = ["FilterConfig", "FilterFault", "NavFilter"]
+
+_DEG = math.pi / 180.0
+STANDARD_GRAVITY_MPS2 = 9.80665
+
+
+@dataclass(frozen=True, slots=True)
+class FilterConfig:
+    """All switches and noise figures of the filter (SI units; densities are root-PSD).
+
+    Noise defaults are for an MTi-class MEMS IMU at 100 Hz on a vibrating airframe (densities
+    inflated over the datasheet to cover vibration) and a GNSS receiver at 5-20 Hz.
+    """
+
+    # --- the paper's contributions (Table I switches) ---
+    pps: bool = True  # Fig. 9 prioritised propagation of states
+    awnb: bool = True  # a_w of eqs. (10)-(11) in the model
+    accel_scale: bool = False  # AS variant: a_w is a per-axis scale on a~ (overrides the additive a_w)
+    dop_switching: bool = True  # eq. (25) normal/outage covariance sets (also what force_outage acts on)
+    augmented: bool = False  # noise in the sigma points, eqs. (23)-(24)
+    # --- product improvements (off in the paper/benchmark presets) ---
+    use_reported_accuracy: bool = True  # R from h_acc/v_acc/vel_acc when the receiver gives them
+    outage_fuse: bool = False  # in OUTAGE mode: True fuses with the outage set (paper), False skips GNSS
+    latency_compensation: bool = True  # account for the fix's age/timestamp in h (p - v * latency)
+    # --- earth model ---
+    origin_lat_rad: float = math.nan  # for gravity and earth rate; NaN: standard gravity, no earth rate
+    earth_rate: bool = False  # eq. (17)-(18) C^T omega_e^n in the rate, and Coriolis of eq. (1)
+    transport_rate: bool = False  # omega_en of eq. (1) from the estimated velocity
+    gravity_mps2: float = math.nan  # NaN: from origin latitude, or standard gravity
+    # --- IMU noise ---
+    acc_noise_density: float = 0.02  # n_b, m/s^2/sqrt(Hz)
+    gyro_noise_density: float = 0.002  # n_omega, rad/s/sqrt(Hz)
+    acc_bias_rw: float = 1e-3  # w_ab of eq. (9), m/s^2/sqrt(s)
+    awnb_rw: float = 1e-4  # a_w process noise, m/s^2/sqrt(s) (eq. (11) literal: 0); 1/sqrt(s) in AS
+    gyro_bias_rw: float = 2e-5  # w_omega_b of eq. (20), rad/s/sqrt(s)
+    quat_jitter: float = 1e-10  # variance added along q (the norm direction only) to keep P PD
+    # --- initial 1-sigma ---
+    init_pos_sigma_m: float = 3.0
+    init_vel_sigma_mps: float = 0.5
+    init_att_sigma_rad: float = 5.0 * _DEG
+    init_acc_bias_sigma_mps2: float = 0.2
+    init_awnb_sigma: float = 0.2  # m/s^2 (AWNB) or dimensionless (AS)
+    init_gyro_bias_sigma_radps: float = 0.5 * _DEG
+    # --- GNSS measurement noise (1-sigma), eq. (25) sets ---
+    gnss_pos_h_sigma_m: float = 1.0
+    gnss_pos_v_sigma_m: float = 2.0
+    gnss_vel_sigma_mps: float = 0.2
+    gnss_outage_pos_sigma_m: float = 50.0
+    gnss_outage_vel_sigma_mps: float = 10.0
+    gnss_min_pos_sigma_m: float = 0.02  # floor for reported accuracies
+    gnss_min_vel_sigma_mps: float = 0.02
+    dop_threshold: float = 5.0  # norm(HDOP, VDOP) at or above which eq. (25) selects the outage set
+    dop_hysteresis: float = 1.0  # leave the outage set only below threshold - hysteresis
+    max_gnss_latency_s: float = 1.0  # older (or further in the future) fixes are rejected ("stale")
+    lever_arm_body_m: tuple[float, float, float] = (0.0, 0.0, 0.0)  # r_gps^imu of eqs. (21)-(22)
+    # --- attitude (y^q) measurement noise, body-frame small angles ---
+    att_sigma_rp_rad: float = 1.0 * _DEG
+    att_sigma_yaw_rad: float = 2.0 * _DEG
+    # --- UKF scaling and time handling ---
+    ukf_alpha: float = 1.0
+    ukf_beta: float = 2.0
+    ukf_kappa: float = 0.0
+    max_dt_s: float = 0.5  # IMU gaps above this are not integrated (counted in imu_gaps)
+
+    @classmethod
+    def paper(cls) -> FilterConfig:
+        """Lau et al. as published: PPS + AWNB + eq. (25) sets, augmented UKF, a_w with zero dynamics."""
+        return cls(
+            pps=True,
+            awnb=True,
+            accel_scale=False,
+            dop_switching=True,
+            augmented=True,
+            use_reported_accuracy=False,
+            outage_fuse=True,
+            latency_compensation=False,
+            awnb_rw=0.0,
+        )
+
+    @classmethod
+    def benchmark(cls) -> FilterConfig:
+        """van der Merwe SPKF [12]: random-walk biases only, fixed covariances, GNSS fused as reported."""
+        return cls(
+            pps=False,
+            awnb=False,
+            accel_scale=False,
+            dop_switching=False,
+            augmented=True,
+            use_reported_accuracy=False,
+            outage_fuse=True,
+            latency_compensation=False,
+            awnb_rw=0.0,
+            init_awnb_sigma=1e-3,
+        )
+
+    def replace(self, **changes: object) -> FilterConfig:
+        """``dataclasses.replace`` spelled as a method."""
+        return dataclasses.replace(self, **changes)  # type: ignore[arg-type]
+
+
+def _vec3(a: object) -> FloatArray | None:
+    """A finite float (3,) array or None."""
+    try:
+        v = np.asarray(a, dtype=np.float64).reshape(3)
+    except (TypeError, ValueError):
+        return None
+    return v if np.isfinite(v).all() else None
+
+
+_EMPTY = np.zeros(0)
+_EMPTY2 = np.zeros((0, 0))
+
+
+class NavFilter:
+    """The navigation UKF. One instance per vehicle; not thread-safe; no clock, no I/O."""
+
+    def __init__(self, config: FilterConfig | None = None) -> None:
+        cfg = config if config is not None else FilterConfig()
+        self._validate_config(cfg)
+        self.config = cfg
+        n = M.N_STATE
+        self._sp = SigmaPoints(n, cfg.ukf_alpha, cfg.ukf_beta, cfg.ukf_kappa)
+        # augmented form: only noise terms with non-zero variance enter the sigma points (a zero
+        # variance, e.g. the paper's literal a_w of eq. (11), would make the augmented P singular)
+        nz = [cfg.acc_noise_density, cfg.gyro_noise_density, cfg.acc_bias_rw, cfg.awnb_rw, cfg.gyro_bias_rw]
+        self._noise_idx = np.array([3 * i + k for i, v in enumerate(nz) if v > 0.0 for k in range(3)])
+        self._sp_aug_pred = SigmaPoints(n + len(self._noise_idx), cfg.ukf_alpha, cfg.ukf_beta, cfg.ukf_kappa)
+        self._sp_aug_upd: dict[int, SigmaPoints] = {}
+        lat = cfg.origin_lat_rad
+        if math.isfinite(cfg.gravity_mps2):
+            g = cfg.gravity_mps2
+        elif math.isfinite(lat):
+            g = gravity_mps2(lat)
+        else:
+            g = STANDARD_GRAVITY_MPS2
+        self._grav = np.array([0.0, 0.0, g])
+        if math.isfinite(lat):
+            self._w_ie_ned = np.array(
+                [EARTH_RATE_RADPS * math.cos(lat), 0.0, -EARTH_RATE_RADPS * math.sin(lat)]
+            )  # Lau et al. eq. (18)
+        else:
+            self._w_ie_ned = np.zeros(3)
+        self._lever = np.asarray(cfg.lever_arm_body_m, dtype=np.float64).reshape(3)
+        self._x = np.zeros(n)
+        self._x[6] = 1.0
+        self._P = np.eye(n)
+        self._t_us = 0
+        self._initialized = False
+        self._gyro_raw = np.zeros(3)
+        self._q_dt = -1.0
+        self._Q_base = np.zeros((n, n))
+        self._Qn = np.zeros((M.N_NOISE, M.N_NOISE))
+        self._dop_mode = Mode.NORMAL
+        self._forced_outage = False
+        self.reset_count = 0
+        self.rejected_imu = 0
+        self.rejected_gnss = 0
+        self.rejected_attitude = 0
+        self.imu_gaps = 0
+        self.faults = 0
+        self.imu_steps = 0
+        self.last_rejection = ""
+
+    # ------------------------------------------------------------------ configuration / life cycle
+    @staticmethod
+    def _validate_config(cfg: FilterConfig) -> None:
+        positive = [
+            "acc_noise_density", "gyro_noise_density", "init_pos_sigma_m", "init_vel_sigma_mps",
+            "init_att_sigma_rad", "init_acc_bias_sigma_mps2", "init_awnb_sigma",
+            "init_gyro_bias_sigma_radps", "gnss_pos_h_sigma_m", "gnss_pos_v_sigma_m", "gnss_vel_sigma_mps",
+            "gnss_outage_pos_sigma_m", "gnss_outage_vel_sigma_mps", "gnss_min_pos_sigma_m",
+            "gnss_min_vel_sigma_mps", "att_sigma_rp_rad", "att_sigma_yaw_rad", "max_dt_s",
+            "max_gnss_latency_s", "quat_jitter",
+        ]
+        for name in positive:
+            v = getattr(cfg, name)
+            if not (math.isfinite(v) and v > 0.0):
+                raise ValueError(f"FilterConfig.{name} must be finite and > 0, got {v!r}")
+        for name in ("acc_bias_rw", "awnb_rw", "gyro_bias_rw", "dop_hysteresis"):
+            v = getattr(cfg, name)
+            if not (math.isfinite(v) and v >= 0.0):
+                raise ValueError(f"FilterConfig.{name} must be finite and >= 0, got {v!r}")
+        if not np.isfinite(np.asarray(cfg.lever_arm_body_m, dtype=float)).all():
+            raise ValueError("FilterConfig.lever_arm_body_m must be finite")
+
+    @property
+    def initialized(self) -> bool:
+        return self._initialized
+
+    @property
+    def t_us(self) -> int:
+        """Time of the estimate (the last integrated IMU sample, or the initialisation time)."""
+        return self._t_us
+
+    @property
+    def mode(self) -> Mode:
+        """NORMAL / OUTAGE: eq. (25) with hysteresis (when dop_switching), or forced by the service."""
+        return Mode.OUTAGE if (self._forced_outage or self._dop_mode is Mode.OUTAGE) else Mode.NORMAL
+
+    @property
+    def x(self) -> FloatArray:
+        """A copy of the 19-state mean (layout in ``estimator.model``)."""
+        return self._x.copy()
+
+    @property
+    def P(self) -> FloatArray:
+        """A copy of the 19x19 state covariance."""
+        return self._P.copy()
+
+    def set_covariance(self, P: FloatArray) -> None:
+        """Replace P (recovery tools and tests); must be (19, 19) and finite, is symmetrised."""
+        P = np.asarray(P, dtype=np.float64)
+        if P.shape != (M.N_STATE, M.N_STATE) or not np.isfinite(P).all():
+            raise ValueError("P must be a finite (19, 19) array")
+        self._P = 0.5 * (P + P.T)
+
+    def counters(self) -> dict[str, int]:
+        """Rejection/gap/fault/reset counters (for the service's status output)."""
+        return {
+            "imu_steps": self.imu_steps,
+            "rejected_imu": self.rejected_imu,
+            "rejected_gnss": self.rejected_gnss,
+            "rejected_attitude": self.rejected_attitude,
+            "imu_gaps": self.imu_gaps,
+            "faults": self.faults,
+            "reset_count": self.reset_count,
+        }
+
+    def initialize(
+        self,
+        t_us: int,
+        pos_ned_m: FloatArray,
+        vel_ned_mps: FloatArray,
+        q_ned_from_body_wxyz: FloatArray,
+    ) -> None:
+        """Start the filter at ``t_us`` from a position/velocity/attitude; biases zero, P from config.
+
+        Raises ValueError on non-finite or malformed input (nothing is changed then).
+        """
+        self._start(t_us, pos_ned_m, vel_ned_mps, q_ned_from_body_wxyz, keep_biases=False)
+
+    def reset(
+        self,
+        t_us: int,
+        pos_ned_m: FloatArray,
+        vel_ned_mps: FloatArray,
+        q_ned_from_body_wxyz: FloatArray,
+        *,
+        keep_biases: bool = False,
+    ) -> None:
+        """Re-initialise (e.g. after a FilterFault); increments ``reset_count``.
+
+        ``keep_biases`` keeps the current bias estimates (their covariance back to the initial one).
+        """
+        self._start(t_us, pos_ned_m, vel_ned_mps, q_ned_from_body_wxyz, keep_biases=keep_biases)
+        self.reset_count += 1
+
+    def _start(
+        self, t_us: int, pos: FloatArray, vel: FloatArray, q: FloatArray, *, keep_biases: bool
+    ) -> None:
+        p3, v3 = _vec3(pos), _vec3(vel)
+        try:
+            q4 = np.asarray(q, dtype=np.float64).reshape(4)
+        except (TypeError, ValueError) as exc:
+            raise ValueError("q_ned_from_body_wxyz must have 4 components") from exc
+        qn = float(np.sqrt(q4 @ q4))
+        if p3 is None or v3 is None or not np.isfinite(q4).all() or not qn > 1e-6:
+            raise ValueError("initialize: position, velocity and quaternion must be finite (q non-zero)")
+        x = np.zeros(M.N_STATE)
+        if keep_biases and self._initialized:
+            x[10:19] = self._x[10:19]
+        x[M.POS], x[M.VEL] = p3, v3
+        x[M.QUAT] = q4 / qn * (1.0 if q4[0] >= 0.0 else -1.0)
+        cfg = self.config
+        d = np.zeros(M.N_STATE)
+        d[M.POS] = cfg.init_pos_sigma_m**2
+        d[M.VEL] = cfg.init_vel_sigma_mps**2
+        d[M.ACC_B] = cfg.init_acc_bias_sigma_mps2**2
+        d[M.ACC_W] = cfg.init_awnb_sigma**2
+        d[M.GYR_B] = cfg.init_gyro_bias_sigma_radps**2
+        P = np.diag(d)
+        qv = x[M.QUAT]
+        # small-angle attitude covariance in quaternion form: dq = 0.5 Ξ(q) dθ, Ξ Ξ^T = I - q q^T
+        P[M.QUAT, M.QUAT] = 0.25 * cfg.init_att_sigma_rad**2 * (np.eye(4) - np.outer(qv, qv)) + (
+            cfg.quat_jitter * np.outer(qv, qv)
+        )
+        self._x, self._P = x, P
+        self._t_us = int(t_us)
+        self._initialized = True
+        self._dop_mode = Mode.NORMAL
+
+    # ------------------------------------------------------------------ time update
+    def _reject_imu(self, reason: str) -> None:
+        self.rejected_imu += 1
+        self.last_rejection = f"imu: {reason}"
+
+    def _noise_tables(self, dt: float) -> None:
+        """Q (additive form) and Qn (augmented form) parts that depend only on dt; cached."""
+        cfg = self.config
+        qa, qg = cfg.acc_noise_density**2, cfg.gyro_noise_density**2
+        Q = np.zeros((M.N_STATE, M.N_STATE))
+        i3 = np.eye(3)
+        # white acceleration noise integrated into v and p (isotropic, so C Qa C^T = Qa)
+        Q[M.POS, M.POS] = qa * dt**3 / 3.0 * i3
+        Q[M.POS, M.VEL] = Q[M.VEL, M.POS] = qa * dt**2 / 2.0 * i3
+        Q[M.VEL, M.VEL] = qa * dt * i3
+        Q[M.ACC_B, M.ACC_B] = cfg.acc_bias_rw**2 * dt * i3  # eq. (9)
+        Q[M.ACC_W, M.ACC_W] = cfg.awnb_rw**2 * dt * i3  # eq. (11) (+ the configured adaptation noise)
+        Q[M.GYR_B, M.GYR_B] = cfg.gyro_bias_rw**2 * dt * i3  # eq. (20)
+        self._Q_base = Q
+        self._q_att = 0.25 * qg * dt
+        qn = np.zeros(M.N_NOISE)
+        qn[M.NOISE_ACC] = qa / dt  # per-sample white noise of the measured specific force
+        qn[M.NOISE_GYR] = qg / dt
+        qn[M.NOISE_ACC_B] = cfg.acc_bias_rw**2 * dt
+        qn[M.NOISE_ACC_W] = cfg.awnb_rw**2 * dt
+        qn[M.NOISE_GYR_B] = cfg.gyro_bias_rw**2 * dt
+        self._Qn = np.diag(qn[self._noise_idx])
+        self._q_dt = dt
+
+    def _quat_q(self, q: FloatArray, att_var: float) -> FloatArray:
+        qq = np.outer(q, q)
+        out: FloatArray = att_var * (np.eye(4) - qq) + self.config.quat_jitter * qq
+        return out
+
+    def predict(self, imu: ImuSample) -> None:
+        """Eqs. (12)-(20): propagate mean and covariance to ``imu.t_us`` with one IMU sample.
+
+        Rejected and counted (state untouched): before initialisation, non-finite values, time not
+        increasing. A gap above ``max_dt_s`` is not integrated: time jumps to the sample, P grows by
+        the process noise of the gap (capped at 10 s), ``imu_gaps`` counts it.
+        Raises :class:`FilterFault` when P is not positive definite (state untouched).
+        """
+        if not self._initialized:
+            self._reject_imu("not initialised")
+            return
+        acc, gyro = _vec3(imu.acc_body_mps2), _vec3(imu.gyro_body_radps)
+        if acc is None or gyro is None:
+            self._reject_imu("non-finite or malformed sample")
+            return
+        dt = (int(imu.t_us) - self._t_us) * 1e-6
+        if dt <= 0.0:
+            self._reject_imu("time not increasing" if dt < 0.0 else "duplicate time")
+            return
+        cfg = self.config
+        if dt > cfg.max_dt_s:
+            self.imu_gaps += 1
+            self.last_rejection = f"imu: gap of {dt:.3f} s not integrated"
+            g = min(dt, 10.0)
+            self._noise_tables(g)
+            Q = self._Q_base.copy()
+            Q[M.QUAT, M.QUAT] = self._quat_q(self._x[M.QUAT], self._q_att)
+            self._P = self._P + Q
+            self._t_us = int(imu.t_us)
+            self._gyro_raw = gyro
+            return
+        if abs(dt - self._q_dt) > 1e-9:
+            self._noise_tables(dt)
+        x, P = self._x, self._P
+        rate_corr: FloatArray | None = None
+        acc_corr: FloatArray | None = None
+        if cfg.earth_rate or cfg.transport_rate:
+            rate_corr, acc_corr = self._earth_terms(x)
+        awnb, scale, grav = cfg.awnb, cfg.accel_scale, self._grav
+        try:
+            if cfg.augmented:
+
+                nidx = self._noise_idx
+
+                def fa(X: FloatArray, Wa: FloatArray) -> FloatArray:
+                    W = np.zeros((X.shape[0], M.N_NOISE))
+                    W[:, nidx] = Wa
+                    return M.propagate(
+                        X, acc, gyro, dt, grav, awnb=awnb, accel_scale=scale,
+                        rate_corr_body_radps=rate_corr, acc_corr_ned_mps2=acc_corr, W=W,
+                    )
+
+                jit = np.zeros((M.N_STATE, M.N_STATE))
+                jit[M.QUAT, M.QUAT] = self._quat_q(x[M.QUAT], 0.0)
+                x_new, P_new = predict_augmented(x, P, fa, self._Qn, self._sp_aug_pred, M.state_mean, None, jit)
+            else:
+
+                def f(X: FloatArray) -> FloatArray:
+                    return M.propagate(
+                        X, acc, gyro, dt, grav, awnb=awnb, accel_scale=scale,
+                        rate_corr_body_radps=rate_corr, acc_corr_ned_mps2=acc_corr,
+                    )
+
+                Q = self._Q_base.copy()
+                Q[M.QUAT, M.QUAT] = self._quat_q(x[M.QUAT], self._q_att)
+                x_new, P_new = predict_additive(x, P, f, Q, self._sp, M.state_mean)
+        except FilterFault:
+            self.faults += 1
+            raise
+        self._x, self._P = x_new, P_new
+        self._t_us = int(imu.t_us)
+        self._gyro_raw = gyro
+        self.imu_steps += 1
+
+    def _earth_terms(self, x: FloatArray) -> tuple[FloatArray, FloatArray]:
+        """C^T (omega_ie + omega_en) in body (eq. (17)) and -(2 omega_ie + omega_en) × v (eq. (1)).
+
+        Evaluated at the mean (their spread over the sigma points is below 1e-9 rad/s).
+        """
+        cfg = self.config
+        w_ie = self._w_ie_ned if cfg.earth_rate else np.zeros(3)
+        w_en = np.zeros(3)
+        if cfg.transport_rate and math.isfinite(cfg.origin_lat_rad):
+            lat = cfg.origin_lat_rad
+            r = WGS84_A_M - float(x[2])
+            vn, ve = float(x[3]), float(x[4])
+            w_en = np.array([ve / r, -vn / r, -ve * math.tan(lat) / r])
+        w_in = w_ie + w_en
+        c = M.dcm_batch(x[None, M.QUAT])[0]
+        rate_body: FloatArray = c.T @ w_in  # C^T omega^n of eq. (17)
+        cor: FloatArray = -M.cross_batch(2.0 * w_ie + w_en, x[M.VEL])
+        return rate_body, cor
+
+    # ------------------------------------------------------------------ measurement updates
+    def _sp_upd(self, m: int) -> SigmaPoints:
+        sp = self._sp_aug_upd.get(m)
+        if sp is None:
+            c = self.config
+            sp = SigmaPoints(M.N_STATE + m, c.ukf_alpha, c.ukf_beta, c.ukf_kappa)
+            self._sp_aug_upd[m] = sp
+        return sp
+
+    def _update(
+        self, hx: M.MeasBatchFn, z: FloatArray, R: FloatArray, where: str
+    ) -> UpdateResult:
+        if self.config.augmented:
+
+            def ha(X: FloatArray, V: FloatArray) -> FloatArray:
+                out: FloatArray = hx(X) + V
+                return out
+
+            return update_augmented(self._x, self._P, ha, z, R, self._sp_upd(z.shape[0]), where=where)
+        return update_additive(self._x, self._P, hx, z, R, self._sp, where=where)
+
+    def _commit(self, x: FloatArray, P: FloatArray) -> None:
+        q = x[M.QUAT]
+        x[M.QUAT] = q / math.sqrt(float(q @ q))
+        self._x, self._P = x, P
+
+    def _gnss_R(self, fix: GnssFix, outage_set: bool) -> tuple[FloatArray, FloatArray]:
+        """Diagonal variances (pos (3,), vel (3,)) for the GNSS channels: eq. (25) sets or reported."""
+        c = self.config
+        if outage_set:
+            return np.full(3, c.gnss_outage_pos_sigma_m**2), np.full(3, c.gnss_outage_vel_sigma_mps**2)
+        sh, sv, svel = c.gnss_pos_h_sigma_m, c.gnss_pos_v_sigma_m, c.gnss_vel_sigma_mps
+        if c.use_reported_accuracy:
+            if math.isfinite(fix.h_acc_m) and fix.h_acc_m > 0.0:
+                sh = max(fix.h_acc_m, c.gnss_min_pos_sigma_m)
+                sv = max(fix.v_acc_m, c.gnss_min_pos_sigma_m) if math.isfinite(fix.v_acc_m) else 2.0 * sh
+            elif math.isfinite(fix.v_acc_m) and fix.v_acc_m > 0.0:
+                sv = max(fix.v_acc_m, c.gnss_min_pos_sigma_m)
+            if math.isfinite(fix.vel_acc_mps) and fix.vel_acc_mps > 0.0:
+                svel = max(fix.vel_acc_mps, c.gnss_min_vel_sigma_mps)
+        if fix.fix_type == FixType.FIX_2D:
+            sv = max(sv, c.gnss_outage_pos_sigma_m)  # no vertical information in a 2D fix
+        return np.array([sh * sh, sh * sh, sv * sv]), np.full(3, svel * svel)
+
+    def _next_dop_mode(self, fix: GnssFix) -> Mode:
+        """Eq. (25) with hysteresis on norm(HDOP, VDOP); unknown DOP keeps the current mode."""
+        c = self.config
+        mode = self._dop_mode
+        if not c.dop_switching:
+            return Mode.NORMAL
+        dn = fix.dop_norm
+        if not math.isfinite(dn):
+            return mode
+        if mode is Mode.NORMAL and dn >= c.dop_threshold:
+            return Mode.OUTAGE
+        if mode is Mode.OUTAGE and dn < c.dop_threshold - c.dop_hysteresis:
+            return Mode.NORMAL
+        return mode
+
+    def force_outage(self, on: bool) -> None:
+        """The service's outage detector forces (or releases) the OUTAGE mode."""
+        self._forced_outage = bool(on)
+
+    def update_gnss(
+        self, fix: GnssFix, *, gate_nis: float | None = None, dry_run: bool = False
+    ) -> list[FusionReport]:
+        """Fuse one GNSS fix (position with eq. (21), velocity with eq. (22)); reports ``[vel, pos]``.
+
+        Each channel's report has its innovation, S, NIS, whether it was fused and why not
+        (``reason``: "absent", "no-fix", "stale", "outage", "gate", "dry-run", "not initialised",
+        "non-finite"). A channel that is absent has empty arrays and NaN NIS. With ``pps`` and both
+        channels fused, the mean update follows Fig. 9 (docs/estimator.md). ``dry_run`` computes the
+        innovations with the state, covariance and mode untouched.
+        """
+        chans: tuple[str, str] = ("gnss_vel", "gnss_pos")
+        t = int(fix.t_us)
+        reason: dict[str, str] = {}
+        vel = None if fix.vel_ned_mps is None else _vec3(fix.vel_ned_mps)
+        pos = None if fix.pos_ned_m is None else _vec3(fix.pos_ned_m)
+        bad = (fix.vel_ned_mps is not None and vel is None) or (fix.pos_ned_m is not None and pos is None)
+        if not self._initialized or bad:
+            why = "not initialised" if not self._initialized else "non-finite"
+            if bad:
+                self.rejected_gnss += 1
+                self.last_rejection = "gnss: non-finite or malformed fix"
+            return [self._empty_report(ch, t, why) for ch in chans]
+        next_mode = self._next_dop_mode(fix)
+        mode = Mode.OUTAGE if (self._forced_outage or next_mode is Mode.OUTAGE) else Mode.NORMAL
+        if not dry_run:
+            self._dop_mode = next_mode
+        c = self.config
+        no_fix = fix.fix_type < FixType.FIX_2D
+        latency = (self._t_us - t) * 1e-6 + (fix.age_s if math.isfinite(fix.age_s) else 0.0)
+        stale = abs(latency) > c.max_gnss_latency_s
+        data: dict[str, FloatArray] = {}
+        for ch, val in (("gnss_vel", vel), ("gnss_pos", pos)):
+            if val is None:
+                reason[ch] = "no-fix" if (no_fix or ch == "gnss_pos") else "absent"
+            elif no_fix:
+                reason[ch] = "no-fix"
+            elif stale:
+                reason[ch] = "stale"
+            else:
+                data[ch] = val
+        if stale and data == {} and not no_fix:
+            self.rejected_gnss += 1
+            self.last_rejection = f"gnss: stale fix ({latency:.3f} s)"
+        outage_set = c.dop_switching and mode is Mode.OUTAGE
+        r_pos, r_vel = self._gnss_R(fix, outage_set)
+        lat_s = latency if c.latency_compensation else 0.0
+        gyro = self._gyro_raw
+        lever = self._lever
+        blocks = {"gnss_vel": r_vel, "gnss_pos": r_pos}
+
+        def run(sel: list[str]) -> UpdateResult:
+            def hx(X: FloatArray) -> FloatArray:
+                parts = [
+                    M.h_gnss_vel(X, lever, gyro) if ch == "gnss_vel" else M.h_gnss_pos(X, lever, lat_s)
+                    for ch in sel
+                ]
+                return parts[0] if len(parts) == 1 else np.concatenate(parts, axis=1)
+
+            z = np.concatenate([data[ch] for ch in sel])
+            R = np.diag(np.concatenate([blocks[ch] for ch in sel]))
+            return self._update(hx, z, R, "update " + "+".join(sel))
+
+        cand = [ch for ch in chans if ch in data]
+        if not cand:
+            return [self._empty_report(ch, t, reason[ch], mode) for ch in chans]
+        try:
+            res = run(cand)
+        except FilterFault:
+            self.faults += 1
+            raise
+        sub = self._channel_stats(res, cand)
+        allow = not (outage_set and not c.outage_fuse)
+        fused: list[str] = []
+        for ch in cand:
+            if dry_run:
+                reason[ch] = "dry-run"
+            elif not allow:
+                reason[ch] = "outage"
+            elif gate_nis is not None and not sub[ch][2] <= gate_nis:
+                reason[ch] = "gate"
+            else:
+                fused.append(ch)
+        if fused:
+            try:
+                final = res if fused == cand else run(fused)
+                x_new = self._pps_mean(final, fused) if (c.pps and len(fused) == 2) else final.x.copy()
+            except FilterFault:
+                self.faults += 1
+                raise
+            self._commit(x_new, final.P)
+        reports = []
+        for ch in chans:
+            if ch in sub:
+                nu, S, nis = sub[ch]
+                ok = ch in fused
+                reports.append(FusionReport(ch, t, nu, S, nis, ok, "" if ok else reason[ch], mode))
+            else:
+                reports.append(self._empty_report(ch, t, reason[ch], mode))
+        return reports
+
+    def _pps_mean(self, res: UpdateResult, sel: list[str]) -> FloatArray:
+        """Fig. 9 steps 4.6.1-4.6.4 on the joint [vel, pos] update (interpretation: docs/estimator.md).
+
+        4.6.1 v+ = v- + K_v nu; 4.6.2 y* = y with the velocity slot replaced by the just-updated
+        velocity (expressed as an antenna-velocity measurement: y*_v = y_hat_v + (v+ - v-)); 4.6.3
+        p+ = p- + K_p (y* - y_hat); 4.6.4 every other state with K (y - y_hat). P is the standard 4.7.
+        """
+        iv = sel.index("gnss_vel") * 3
+        K, nu = res.K, res.innovation
+        x = self._x.copy()
+        dv = K[M.VEL] @ nu  # Fig. 9 step 4.6.1
+        nu_star = nu.copy()
+        nu_star[iv : iv + 3] = dv  # Fig. 9 step 4.6.2: y*_v - y_hat_v = v+ - v-
+        x[M.VEL] += dv
+        x[M.POS] += K[M.POS] @ nu_star  # Fig. 9 step 4.6.3
+        x[6:19] += K[6:19] @ nu  # Fig. 9 step 4.6.4
+        return x
+
+    @staticmethod
+    def _channel_stats(res: UpdateResult, sel: list[str]) -> dict[str, tuple[FloatArray, FloatArray, float]]:
+        out = {}
+        for i, ch in enumerate(sel):
+            s = slice(3 * i, 3 * i + 3)
+            nu = res.innovation[s].copy()
+            S = res.S[s, s].copy()
+            try:
+                nis = float(nu @ np.linalg.solve(S, nu))
+            except np.linalg.LinAlgError:
+                nis = math.inf
+            out[ch] = (nu, S, nis)
+        return out
+
+    def _empty_report(self, ch: str, t: int, reason: str, mode: Mode | None = None) -> FusionReport:
+        return FusionReport(ch, t, _EMPTY, _EMPTY2, math.nan, False, reason, self.mode if mode is None else mode)
+
+    def update_attitude(self, att: AttitudeSample, *, gate_nis: float | None = None) -> FusionReport:
+        """Fuse the IMU's own attitude output (the y^q of Fig. 9) as a 3-axis small-angle residual."""
+        t = int(att.t_us)
+        if not self._initialized:
+            return FusionReport("attitude", t, _EMPTY, _EMPTY2, math.nan, False, "not initialised", self.mode)
+        try:
+            q = np.asarray(att.q_ned_from_body_wxyz, dtype=np.float64).reshape(4)
+        except (TypeError, ValueError):
+            q = np.full(4, math.nan)
+        qn = float(np.sqrt(q @ q)) if np.isfinite(q).all() else math.nan
+        if not (math.isfinite(qn) and abs(qn - 1.0) < 0.1):
+            self.rejected_attitude += 1
+            self.last_rejection = "attitude: non-finite or non-unit quaternion"
+            return FusionReport("attitude", t, _EMPTY, _EMPTY2, math.nan, False, "non-finite", self.mode)
+        q = q / qn
+        c = self.config
+        R = np.diag([c.att_sigma_rp_rad**2, c.att_sigma_rp_rad**2, c.att_sigma_yaw_rad**2])
+
+        def hx(X: FloatArray) -> FloatArray:
+            return M.h_attitude(X, q)
+
+        try:
+            res = self._update(hx, np.zeros(3), R, "update attitude")
+        except FilterFault:
+            self.faults += 1
+            raise
+        if gate_nis is not None and not res.nis <= gate_nis:
+            return FusionReport("attitude", t, res.innovation, res.S, res.nis, False, "gate", self.mode)
+        self._commit(res.x.copy(), res.P)
+        return FusionReport("attitude", t, res.innovation, res.S, res.nis, True, "", self.mode)
+
+    # ------------------------------------------------------------------ output
+    def state(self) -> NavState:
+        """Snapshot at the last IMU time, with 3x3 covariances for MAVLink's covariance fields."""
+        x, P = self._x, self._P
+        q = x[M.QUAT].copy()
+        sign = 1.0 if q[0] >= 0.0 else -1.0
+        cov_rv = rotvec_cov_from_quat_cov(q, P[M.QUAT, M.QUAT])
+        att_cov = euler_cov_from_rotvec_cov(q, cov_rv)
+        return NavState(
+            t_us=self._t_us,
+            pos_ned_m=x[M.POS].copy(),
+            vel_ned_mps=x[M.VEL].copy(),
+            q_ned_from_body_wxyz=sign * q,
+            acc_bias_body_mps2=x[M.ACC_B].copy(),
+            acc_awnb_body_mps2=x[M.ACC_W].copy(),
+            gyro_bias_body_radps=x[M.GYR_B].copy(),
+            gyro_body_radps=self._gyro_raw - x[M.GYR_B],
+            pos_cov_ned_m2=P[M.POS, M.POS].copy(),
+            vel_cov_ned_m2ps2=P[M.VEL, M.VEL].copy(),
+            att_cov_rad2=0.5 * (att_cov + att_cov.T),
+            mode=self.mode,
+            reset_count=self.reset_count,
+            extra={k: float(v) for k, v in self.counters().items()},
+        )

@@ -1,0 +1,251 @@
+"""The navigation model of Lau et al.: 19-state layout, batched process and measurement functions.
+
+State (rows of the sigma-point batch, columns below; units SI, frames per ``estimator.types``):
+
+====== ========= ======================================================================
+slice  columns   meaning
+====== ========= ======================================================================
+POS    0:3       p, position of the IMU in NED, m
+VEL    3:6       v, velocity of the IMU in NED, m/s
+QUAT   6:10      q_ned_from_body, wxyz (additive in the filter, renormalised every step)
+ACC_B  10:13     a_b, accelerometer random-walk bias, body, m/s^2 (eqs. 8-9)
+ACC_W  13:16     a_w, acceleration white noise bias, body, m/s^2 (eqs. 10-11); dimensionless
+                 scale factor in the AS variant
+GYR_B  16:19     omega_b, gyro random-walk bias, body, rad/s (eqs. 17, 19-20)
+====== ========= ======================================================================
+
+Process noise rows of the augmented form (``NOISE_*``, 15 columns): accelerometer white noise
+n_b (3, the paper's n_b, eq. 10), gyro white noise n_omega (3, eq. 17), then the increments of a_b,
+a_w and omega_b over the step (3 each).
+
+Every function takes the whole batch ``X`` ``(N, 19)``; there is no loop over sigma points.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable
+
+import numpy as np
+
+from estimator.types import FloatArray
+
+MeasBatchFn = Callable[[FloatArray], FloatArray]
+
+N_STATE = 19
+POS = slice(0, 3)
+VEL = slice(3, 6)
+QUAT = slice(6, 10)
+ACC_B = slice(10, 13)
+ACC_W = slice(13, 16)
+GYR_B = slice(16, 19)
+
+N_NOISE = 15
+NOISE_ACC = slice(0, 3)
+NOISE_GYR = slice(3, 6)
+NOISE_ACC_B = slice(6, 9)
+NOISE_ACC_W = slice(9, 12)
+NOISE_GYR_B = slice(12, 15)
+
+# q ⊗ p = R(p) q: R(p) built from p by an index pattern and a sign pattern (no Python loop)
+_IDX_R = np.array([[0, 1, 2, 3], [1, 0, 3, 2], [2, 3, 0, 1], [3, 2, 1, 0]])
+_SGN_R = np.array([[1.0, -1, -1, -1], [1, 1, 1, -1], [1, -1, 1, 1], [1, 1, -1, 1]])
+
+# Lau et al. eq. (14) as a quadratic form: vec(C) = vec(q q^T) @ _DCM_QUAD (exact for unit q; for a
+# near-unit q it is |q|^2 C, i.e. the 0.5 terms of eq. (14) are written as (e0^2+e1^2-e2^2-e3^2)/2).
+_DCM_QUAD = np.zeros((16, 9))
+
+
+def _fill_dcm_quad() -> None:
+    def add(row: int, col: int, i: int, j: int, c: float) -> None:
+        _DCM_QUAD[4 * i + j, 3 * row + col] += c
+
+    # diagonal: e0^2 + e_k^2 - e_l^2 - e_m^2
+    for d, k in ((0, 1), (1, 2), (2, 3)):
+        for e in range(4):
+            add(d, d, e, e, 1.0 if e in (0, k) else -1.0)
+    # off-diagonal, 2 (e_i e_j -/+ e0 e_k), split over the symmetric qq^T entries
+    pairs = [
+        (0, 1, (1, 2), (0, 3), -1.0), (1, 0, (1, 2), (0, 3), 1.0),
+        (0, 2, (1, 3), (0, 2), 1.0), (2, 0, (1, 3), (0, 2), -1.0),
+        (1, 2, (2, 3), (0, 1), -1.0), (2, 1, (2, 3), (0, 1), 1.0),
+    ]
+    for r, c, (i, j), (k, l), s in pairs:
+        add(r, c, i, j, 1.0)
+        add(r, c, j, i, 1.0)
+        add(r, c, k, l, s)
+        add(r, c, l, k, s)
+
+
+_fill_dcm_quad()
+
+
+def dcm_batch(q: FloatArray) -> FloatArray:
+    """C_b^n of eq. (14) for rows of q ``(N, 4)``: ``(N, 3, 3)``."""
+    n = q.shape[0]
+    qq = (q[:, :, None] * q[:, None, :]).reshape(n, 16)
+    out: FloatArray = (qq @ _DCM_QUAD).reshape(n, 3, 3)
+    return out
+
+
+def rotate_batch(q: FloatArray, v: FloatArray) -> FloatArray:
+    """Rows ``C(q_i) v_i`` (v ``(N,3)`` or ``(3,)``)."""
+    c = dcm_batch(q)
+    if v.ndim == 1:
+        out: FloatArray = c @ v
+        return out
+    out = np.einsum("nij,nj->ni", c, v)
+    return out
+
+
+def cross_batch(a: FloatArray, b: FloatArray) -> FloatArray:
+    """Row-wise a × b for ``(N,3)``/``(3,)`` operands."""
+    return np.stack(
+        [
+            a[..., 1] * b[..., 2] - a[..., 2] * b[..., 1],
+            a[..., 2] * b[..., 0] - a[..., 0] * b[..., 2],
+            a[..., 0] * b[..., 1] - a[..., 1] * b[..., 0],
+        ],
+        axis=-1,
+    )
+
+
+def quat_exp_batch(theta: FloatArray) -> FloatArray:
+    """Exponential map of rotation vectors ``(N,3)`` -> unit quaternions ``(N,4)`` (eqs. (15)-(16))."""
+    ang = np.sqrt(np.einsum("ij,ij->i", theta, theta))
+    half = 0.5 * ang
+    out = np.empty((theta.shape[0], 4))
+    out[:, 0] = np.cos(half)
+    out[:, 1:] = theta * (0.5 * np.sinc(half / math.pi))[:, None]  # sin(|θ|/2)/|θ|, safe at 0
+    return out
+
+
+def quat_right_multiply(q: FloatArray, p: FloatArray) -> FloatArray:
+    """Rows ``q_i ⊗ p_i`` computed as ``R(p_i) q_i``."""
+    r = p[:, _IDX_R] * _SGN_R
+    out: FloatArray = np.einsum("nij,nj->ni", r, q)
+    return out
+
+
+def normalize_rows(q: FloatArray) -> FloatArray:
+    """Unit-norm rows (sign kept: sigma points of one mean never straddle the antipode)."""
+    out: FloatArray = q / np.sqrt(np.einsum("ij,ij->i", q, q))[:, None]
+    return out
+
+
+def corrected_acc(
+    X: FloatArray, acc_body_mps2: FloatArray, awnb: bool, accel_scale: bool, n_acc: FloatArray | None
+) -> FloatArray:
+    """a_bar of eq. (10): the bias-compensated specific force, body frame, one row per sigma point.
+
+    - AWNB (paper): ``a~ - a_b - n_b - a_w``;
+    - AS (paper's alternative): ``a~ ⊙ (1 + a_w) - a_b - n_b`` (a_w a per-axis scale factor);
+    - neither (benchmark [12]): ``a~ - a_b - n_b``.
+    """
+    if accel_scale:
+        a = acc_body_mps2 * (1.0 + X[:, ACC_W]) - X[:, ACC_B]
+    elif awnb:
+        a = acc_body_mps2 - X[:, ACC_B] - X[:, ACC_W]
+    else:
+        a = acc_body_mps2 - X[:, ACC_B]
+    if n_acc is not None:
+        a = a - n_acc
+    return a
+
+
+def propagate(
+    X: FloatArray,
+    acc_body_mps2: FloatArray,
+    gyro_body_radps: FloatArray,
+    dt_s: float,
+    grav_ned_mps2: FloatArray,
+    *,
+    awnb: bool = True,
+    accel_scale: bool = False,
+    rate_corr_body_radps: FloatArray | None = None,
+    acc_corr_ned_mps2: FloatArray | None = None,
+    W: FloatArray | None = None,
+) -> FloatArray:
+    """Discrete process model of eq. (13) over one IMU step, every sigma point at once.
+
+    - attitude: ``q+ = q ⊗ exp(omega_bar dt)`` (exact exponential map of eqs. (15)-(16)), with
+      ``omega_bar = w~ - omega_b - n_omega - C^T omega_ie^n`` (eq. (17); the earth/transport-rate term
+      is passed precomputed as ``rate_corr_body_radps``), then renormalised;
+    - velocity: ``v+ = v + (C_b^n a_mid + g + acc_corr) dt`` where ``a_mid = a_bar + 0.5 θ × a_bar`` is
+      the specific force rotated to the middle of the step (first-order midpoint attitude) -- eq. (13);
+      ``acc_corr`` carries the optional Coriolis/transport terms of eq. (1);
+    - position: trapezoid ``p+ = p + 0.5 (v + v+) dt``;
+    - biases: eqs. (9), (11), (20): constant over the step, plus the noise increments ``W`` (augmented).
+
+    ``W`` ``(N, 15)`` holds the process-noise rows of the augmented form (None: additive form).
+    """
+    wbar = gyro_body_radps - X[:, GYR_B]  # Lau et al. eq. (17)
+    if rate_corr_body_radps is not None:
+        wbar = wbar - rate_corr_body_radps
+    if W is not None:
+        wbar = wbar - W[:, NOISE_GYR]
+    theta = wbar * dt_s
+    q = X[:, QUAT]
+    a_bar = corrected_acc(X, acc_body_mps2, awnb, accel_scale, None if W is None else W[:, NOISE_ACC])
+    a_mid = a_bar + 0.5 * cross_batch(theta, a_bar)
+    acc_ned = rotate_batch(q, a_mid) + grav_ned_mps2  # Lau et al. eq. (13)
+    if acc_corr_ned_mps2 is not None:
+        acc_ned = acc_ned + acc_corr_ned_mps2
+    out = np.empty_like(X)
+    v = X[:, VEL]
+    v_new = v + acc_ned * dt_s
+    out[:, VEL] = v_new
+    out[:, POS] = X[:, POS] + (0.5 * dt_s) * (v + v_new)
+    out[:, QUAT] = normalize_rows(quat_right_multiply(q, quat_exp_batch(theta)))  # eqs. (15)-(16)
+    out[:, 10:19] = X[:, 10:19]  # eqs. (8), (11), (19): biases carried over
+    if W is not None:
+        out[:, ACC_B] += W[:, NOISE_ACC_B]
+        out[:, ACC_W] += W[:, NOISE_ACC_W]
+        out[:, GYR_B] += W[:, NOISE_GYR_B]
+    return out
+
+
+def state_mean(X: FloatArray, Wm: FloatArray) -> FloatArray:
+    """Weighted mean of state rows with the quaternion renormalised (the UKF ``mean_fn`` hook)."""
+    x: FloatArray = Wm @ X
+    q = x[QUAT]
+    x[QUAT] = q / math.sqrt(float(q @ q))
+    return x
+
+
+def h_gnss_pos(X: FloatArray, lever_body_m: FloatArray, latency_s: float) -> FloatArray:
+    """Lau et al. eq. (21): antenna position ``p + C_b^n r`` (minus ``v * latency`` for a late fix)."""
+    y = X[:, POS] + rotate_batch(X[:, QUAT], lever_body_m)
+    if latency_s != 0.0:
+        y = y - latency_s * X[:, VEL]
+    return y
+
+
+def h_gnss_vel(X: FloatArray, lever_body_m: FloatArray, gyro_body_radps: FloatArray) -> FloatArray:
+    """Lau et al. eq. (22): antenna velocity ``v + C_b^n (omega × r)`` with omega = w~ - omega_b."""
+    w = gyro_body_radps - X[:, GYR_B]
+    out: FloatArray = X[:, VEL] + rotate_batch(X[:, QUAT], cross_batch(w, lever_body_m))
+    return out
+
+
+def h_attitude(X: FloatArray, q_meas_wxyz: FloatArray) -> FloatArray:
+    """The y^q channel as a residual: rotation vector of ``conj(q_meas) ⊗ q`` (body frame, rad).
+
+    The measurement value is then 0 (3 components instead of a 4-component quaternion whose norm
+    direction carries no information); sign-aligned by construction (the log takes |w|).
+    """
+    qc = np.array([q_meas_wxyz[0], -q_meas_wxyz[1], -q_meas_wxyz[2], -q_meas_wxyz[3]])
+    # rows conj(q_meas) ⊗ q_i = L(qc) q_i
+    lm = qc[_IDX_L] * _SGN_L
+    d = X[:, QUAT] @ lm.T
+    s = np.sqrt(np.einsum("ij,ij->i", d[:, 1:], d[:, 1:]))
+    w = d[:, 0]
+    ang = 2.0 * np.arctan2(s, np.abs(w))
+    scale = np.where(s > 1e-12, ang / np.maximum(s, 1e-300), 2.0) * np.where(w < 0.0, -1.0, 1.0)
+    out: FloatArray = d[:, 1:] * scale[:, None]
+    return out
+
+
+# p ⊗ q = L(p) q
+_IDX_L = np.array([[0, 1, 2, 3], [1, 0, 3, 2], [2, 3, 0, 1], [3, 2, 1, 0]])
+_SGN_L = np.array([[1.0, -1, -1, -1], [1, 1, -1, 1], [1, 1, 1, -1], [1, -1, 1, 1]])
