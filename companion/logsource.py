@@ -1,0 +1,782 @@
+"""Real flight logs in, the estimator's sample types out: pure reading, no filtering.
+
+``read_log(path)`` understands:
+
+- ArduPilot DataFlash ``.bin`` (through pymavlink's DFReader): ``IMU`` (instance 0) -> :class:`ImuSample`,
+  ``ATT`` (degrees, Z-Y-X Euler) -> :class:`AttitudeSample`, ``GPS`` -> :class:`GnssGeodetic` on the boot
+  clock, merged with the receiver's accuracy record (``UBX3`` of Copter 3.3, ``GPA`` of newer firmware).
+- MAVLink telemetry ``.tlog`` (pymavlink), which is also the service's own flight record: ``HIGHRES_IMU``
+  (else ``SCALED_IMU``, else ArduPilot's ``RAW_IMU``), ``ATTITUDE`` (else ``ATTITUDE_QUATERNION``),
+  ``GPS_RAW_INT``, ``GPS_GLOBAL_ORIGIN`` -> ``origin``, ``HEARTBEAT`` -> ``autopilot``.
+- PX4 ``.ulg`` through pyulog (topics ``sensor_combined``, ``vehicle_gps_position``/``sensor_gps``,
+  ``vehicle_attitude``), and the folder of CSV files that pyulog's ``ulog2csv`` writes (pass the folder
+  or any one of its ``*_sensor_combined_0.csv`` files). The ``.ulg`` path runs the same conversion as the
+  CSV export but has no real ``.ulg`` file to be tested on.
+- A plain CSV of IMU samples (see :data:`CSV_TIME_COLUMNS` and :data:`CSV_IMU_COLUMNS`).
+
+Times: every ``t_us`` is the source's own sample clock (the autopilot's boot time for ArduPilot and PX4
+logs). Body frame FRD, specific force in m/s^2, rates in rad/s, as in ``estimator.types``.
+
+Bad records (non-finite values, unparsable bytes) are skipped and counted in ``LogData.rejected``;
+a file that cannot be read at all raises :class:`LogError` with the reason.
+
+The arrays (``imu_t_us``, ``imu_acc_body_mps2``, ``imu_gyro_body_radps``, ...) are the primary storage so
+that analyses stay vectorised; ``log.imu`` and ``log.attitude`` build the sample lists on first use.
+"""
+
+from __future__ import annotations
+
+import csv
+import math
+import re
+from collections.abc import Iterable
+from dataclasses import dataclass, field
+from functools import cached_property
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from estimator.geodesy import Origin
+from estimator.types import NAN, AttitudeSample, FixType, FloatArray, GnssGeodetic, ImuSample
+
+IntArray = np.ndarray[Any, np.dtype[np.int64]]
+
+# Usable (in-flight, trustworthy) windows of the project's real logs, in seconds of the log's own
+# clock, from ../shared/data/flightlogs/SOURCES.md. Keyed by the file name without extension (the
+# ``.bin``/``.tlog`` of one source share a key; the PX4 CSV export is keyed by its folder name).
+KNOWN_WINDOWS_S: dict[str, tuple[float, float]] = {
+    "ardupilot-copter-quad-ac33dev-2015-log171": (85.0, 215.0),
+    "inertialnav-quad-2014-optflow-lowalt": (0.0, 470.0),
+    "inertialnav-quad-f450-2015-gpsglitch": (50.0, 160.0),
+    "inertialnav-px4-plane-2014-swiss": (17.0, 144.0),
+    "px4-quad-aquaquad-2016-09-17": (110.6, 228.09),
+    # inertialnav-quad-2014-quad122a: SOURCES.md gives no window (the whole log is usable)
+}
+
+# Stretches where the vehicle sits still on the ground (for the Allan analysis), same clock.
+# log171: IMU from boot 11.46 s until the 2 s arming hole at 72.6 s; we stop at 70 s (SOURCES.md: on
+# the ground until ~80 s). The other logs have no still stretch longer than a few seconds.
+KNOWN_STATIC_WINDOWS_S: dict[str, tuple[float, float]] = {
+    "ardupilot-copter-quad-ac33dev-2015-log171": (11.46, 70.0),
+}
+
+# Plain CSV: one time column (first match wins) and at least one full triplet of IMU columns.
+CSV_TIME_COLUMNS: dict[str, float] = {"t_us": 1.0, "time_us": 1.0, "timestamp": 1.0, "t_s": 1e6, "time_s": 1e6}
+CSV_IMU_COLUMNS: dict[str, tuple[tuple[str, ...], tuple[str, ...]]] = {
+    # quantity: (preferred names, short aliases), SI units (m/s^2, rad/s), body FRD
+    "acc": (("acc_x_mps2", "acc_y_mps2", "acc_z_mps2"), ("acc_x", "acc_y", "acc_z")),
+    "gyro": (("gyro_x_radps", "gyro_y_radps", "gyro_z_radps"), ("gyro_x", "gyro_y", "gyro_z")),
+}
+
+G0_MPS2 = 9.80665  # MAVLink SCALED_IMU milli-g
+_UNIX_US_THRESHOLD = 10**15  # a time field above this (31.7 years) is Unix time, not boot time
+
+_MAV_AUTOPILOT = {3: "ardupilot", 12: "px4"}
+
+
+class LogError(ValueError):
+    """The file cannot be read as a flight log (the message says why)."""
+
+
+@dataclass(eq=False)
+class LogData:
+    """What one flight log holds, as the estimator's types (see the module docstring for conventions)."""
+
+    path: Path
+    source_format: str  # "bin", "tlog", "ulg", "ulog-csv", "csv"
+    imu_t_us: IntArray
+    imu_acc_body_mps2: FloatArray  # (N, 3)
+    imu_gyro_body_radps: FloatArray  # (N, 3)
+    att_t_us: IntArray
+    att_q_ned_from_body_wxyz: FloatArray  # (M, 4)
+    gnss: list[GnssGeodetic]
+    origin: Origin | None = None
+    window_us: tuple[int, int] | None = None
+    static_window_us: tuple[int, int] | None = None
+    autopilot: str | None = None  # "ardupilot" | "px4" | None
+    counts: dict[str, int] = field(default_factory=dict)  # records seen per message type / topic
+    rejected: dict[str, int] = field(default_factory=dict)  # records skipped, by reason
+    notes: list[str] = field(default_factory=list)
+
+    @cached_property
+    def imu(self) -> list[ImuSample]:
+        return [
+            ImuSample(int(t), a, g)
+            for t, a, g in zip(self.imu_t_us, self.imu_acc_body_mps2, self.imu_gyro_body_radps, strict=True)
+        ]
+
+    @cached_property
+    def attitude(self) -> list[AttitudeSample]:
+        return [AttitudeSample(int(t), q) for t, q in zip(self.att_t_us, self.att_q_ned_from_body_wxyz, strict=True)]
+
+    def imu_arrays(self, window_us: tuple[int, int] | None = None) -> tuple[IntArray, FloatArray, FloatArray]:
+        """(t_us, acc_body_mps2, gyro_body_radps) restricted to ``start <= t_us < end`` when given."""
+        if window_us is None:
+            return self.imu_t_us, self.imu_acc_body_mps2, self.imu_gyro_body_radps
+        sel = (self.imu_t_us >= window_us[0]) & (self.imu_t_us < window_us[1])
+        return self.imu_t_us[sel], self.imu_acc_body_mps2[sel], self.imu_gyro_body_radps[sel]
+
+    def summary(self) -> str:
+        def span(t: IntArray) -> str:
+            return f"{t[0] / 1e6:.2f}-{t[-1] / 1e6:.2f} s" if len(t) else "-"
+
+        parts = [
+            f"{self.path.name} [{self.source_format}, autopilot={self.autopilot}]",
+            f"imu {len(self.imu_t_us)} ({span(self.imu_t_us)})",
+            f"attitude {len(self.att_t_us)}",
+            f"gnss {len(self.gnss)}",
+            f"origin {'yes' if self.origin else 'no'}",
+        ]
+        if self.window_us:
+            parts.append(f"window {self.window_us[0] / 1e6:.2f}-{self.window_us[1] / 1e6:.2f} s")
+        if self.rejected:
+            parts.append(f"rejected {self.rejected}")
+        return ", ".join(parts)
+
+
+def read_log(path: str | Path) -> LogData:
+    """Read any supported flight log (chosen by suffix, or a folder of PX4 CSV topics)."""
+    p = Path(path)
+    if not p.exists():
+        raise LogError(f"{p}: no such file or folder")
+    if p.is_dir():
+        return _read_px4_csv_folder(p, _px4_csv_prefix_in(p))
+    suffix = p.suffix.lower()
+    if suffix == ".bin":
+        return _read_dataflash(p)
+    if suffix in (".tlog", ".mavlink"):
+        return _read_tlog(p)
+    if suffix == ".ulg":
+        return _read_ulg(p)
+    if suffix == ".csv":
+        m = re.match(r"(.*)_sensor_combined_\d+\.csv$", p.name)
+        if m:
+            return _read_px4_csv_folder(p.parent, m.group(1))
+        return _read_plain_csv(p)
+    raise LogError(f"{p}: unknown log type {suffix!r} (expected .bin, .tlog, .ulg, .csv or a PX4 CSV folder)")
+
+
+# ----------------------------------------------------------------------------------------------------
+# shared helpers
+
+
+def _log_key(p: Path) -> str:
+    return p.name if p.is_dir() else p.stem
+
+
+def _windows_for(key: str) -> tuple[tuple[int, int] | None, tuple[int, int] | None]:
+    def us(w: tuple[float, float] | None) -> tuple[int, int] | None:
+        return None if w is None else (round(w[0] * 1e6), round(w[1] * 1e6))
+
+    return us(KNOWN_WINDOWS_S.get(key)), us(KNOWN_STATIC_WINDOWS_S.get(key))
+
+
+def quat_wxyz_from_euler_zyx(roll_rad: FloatArray, pitch_rad: FloatArray, yaw_rad: FloatArray) -> FloatArray:
+    """q_ned_from_body (w, x, y, z) of Z-Y-X Euler angles (yaw, then pitch, then roll), vectorised."""
+    cr, sr = np.cos(0.5 * roll_rad), np.sin(0.5 * roll_rad)
+    cp, sp = np.cos(0.5 * pitch_rad), np.sin(0.5 * pitch_rad)
+    cy, sy = np.cos(0.5 * yaw_rad), np.sin(0.5 * yaw_rad)
+    q = np.stack(
+        [
+            cr * cp * cy + sr * sp * sy,
+            sr * cp * cy - cr * sp * sy,
+            cr * sp * cy + sr * cp * sy,
+            cr * cp * sy - sr * sp * cy,
+        ],
+        axis=-1,
+    )
+    out: FloatArray = q / np.linalg.norm(q, axis=-1, keepdims=True)
+    return out
+
+
+def _fix_type(value: float) -> FixType:
+    try:
+        return FixType(int(value))
+    except ValueError:
+        return FixType.NO_FIX
+
+
+def _nan_if(value: float, unknown: float) -> float:
+    return NAN if value == unknown else float(value)
+
+
+def _finite_rows(*arrays: FloatArray) -> np.ndarray[Any, np.dtype[np.bool_]]:
+    ok = np.ones(len(arrays[0]), dtype=bool)
+    for a in arrays:
+        ok &= np.all(np.isfinite(a.reshape(len(a), -1)), axis=1)
+    return ok
+
+
+def _build(
+    p: Path,
+    source_format: str,
+    imu_rows: list[tuple[float, ...]],
+    att_t_us: list[int],
+    att_q: FloatArray | None,
+    gnss: list[GnssGeodetic],
+    *,
+    origin: Origin | None,
+    autopilot: str | None,
+    counts: dict[str, int],
+    rejected: dict[str, int],
+    notes: list[str],
+) -> LogData:
+    """Assemble the arrays; ``imu_rows`` are (t_us, ax, ay, az, gx, gy, gz)."""
+    imu = np.asarray(imu_rows, dtype=np.float64).reshape(-1, 7)
+    return _assemble(
+        p,
+        source_format,
+        imu[:, 0],
+        imu[:, 1:4],
+        imu[:, 4:7],
+        np.asarray(att_t_us, dtype=np.float64),
+        np.zeros((0, 4)) if att_q is None else att_q,
+        gnss,
+        origin=origin,
+        autopilot=autopilot,
+        counts=counts,
+        rejected=rejected,
+        notes=notes,
+    )
+
+
+def _assemble(
+    p: Path,
+    source_format: str,
+    imu_t: FloatArray,
+    acc: FloatArray,
+    gyro: FloatArray,
+    att_t: FloatArray,
+    att_q: FloatArray,
+    gnss: list[GnssGeodetic],
+    *,
+    origin: Origin | None,
+    autopilot: str | None,
+    counts: dict[str, int],
+    rejected: dict[str, int],
+    notes: list[str],
+    allow_nan_channel: bool = False,
+) -> LogData:
+    if allow_nan_channel:  # a plain CSV may carry only accelerometers or only gyros
+        ok = (
+            np.isfinite(imu_t)
+            & (np.all(np.isfinite(acc), axis=1) | np.all(np.isnan(acc), axis=1))
+            & (np.all(np.isfinite(gyro), axis=1) | np.all(np.isnan(gyro), axis=1))
+        )
+    else:
+        ok = _finite_rows(imu_t, acc, gyro)
+    if not ok.all():
+        rejected["imu_non_finite"] = rejected.get("imu_non_finite", 0) + int((~ok).sum())
+    imu_t_us = np.rint(imu_t[ok]).astype(np.int64)
+    acc, gyro = acc[ok], gyro[ok]
+    order = np.argsort(imu_t_us, kind="stable")
+    if not np.all(order == np.arange(len(order))):
+        notes.append("IMU records were out of time order; sorted")
+        imu_t_us, acc, gyro = imu_t_us[order], acc[order], gyro[order]
+    if len(att_q):
+        norm = np.linalg.norm(att_q, axis=1)
+        okq = _finite_rows(att_t, att_q) & (norm > 0.5) & (norm < 1.5)
+        if not okq.all():
+            rejected["attitude_invalid"] = rejected.get("attitude_invalid", 0) + int((~okq).sum())
+        att_t_us = np.rint(att_t[okq]).astype(np.int64)
+        att_q = att_q[okq] / norm[okq, None]
+    else:
+        att_t_us = np.zeros(0, dtype=np.int64)
+        att_q = np.zeros((0, 4))
+    window_us, static_us = _windows_for(_log_key(p))
+    if origin is None:
+        origin = _first_3d_fix_origin(gnss, window_us)
+    return LogData(
+        path=p,
+        source_format=source_format,
+        imu_t_us=imu_t_us,
+        imu_acc_body_mps2=np.ascontiguousarray(acc, dtype=np.float64),
+        imu_gyro_body_radps=np.ascontiguousarray(gyro, dtype=np.float64),
+        att_t_us=att_t_us,
+        att_q_ned_from_body_wxyz=np.ascontiguousarray(att_q, dtype=np.float64),
+        gnss=gnss,
+        origin=origin,
+        window_us=window_us,
+        static_window_us=static_us,
+        autopilot=autopilot,
+        counts=counts,
+        rejected=rejected,
+        notes=notes,
+    )
+
+
+def _first_3d_fix_origin(gnss: list[GnssGeodetic], window_us: tuple[int, int] | None) -> Origin | None:
+    """The tlog conversions' rule (SOURCES.md): first 3-D fix inside the usable window, else anywhere."""
+    for g in gnss:
+        if g.fix_type >= FixType.FIX_3D and (window_us is None or window_us[0] <= g.t_us < window_us[1]):
+            return Origin.from_deg(g.lat_deg, g.lon_deg, g.alt_m)
+    return None
+
+
+def _vel_from_course(speed_mps: float, course_deg: float, down_mps: float) -> FloatArray | None:
+    if not (math.isfinite(speed_mps) and math.isfinite(course_deg)):
+        return None
+    c = math.radians(course_deg)
+    return np.array([speed_mps * math.cos(c), speed_mps * math.sin(c), down_mps])
+
+
+# ----------------------------------------------------------------------------------------------------
+# ArduPilot DataFlash .bin
+
+
+def _read_dataflash(p: Path) -> LogData:
+    from pymavlink import mavutil
+
+    try:
+        mlog = mavutil.mavlink_connection(str(p))
+    except Exception as exc:  # pymavlink raises bare Exceptions on garbage headers
+        raise LogError(f"{p}: not a readable DataFlash log: {exc}") from exc
+    try:
+        return _dataflash_from(p, mlog)
+    finally:
+        mlog.close()
+
+
+def _dataflash_from(p: Path, mlog: Any) -> LogData:
+    counts: dict[str, int] = {}
+    rejected: dict[str, int] = {}
+    notes: list[str] = []
+    imu_rows: list[tuple[float, ...]] = []
+    att_rows: list[tuple[float, float, float, float]] = []
+    gps_rows: list[dict[str, Any]] = []
+    acc_by_key: dict[tuple[int, int], tuple[float, float, float, float]] = {}  # (time_us, inst) -> hAcc...
+    last_imu_us = -1
+    wanted = ["IMU", "ATT", "GPS", "UBX3", "GPA", "MSG"]
+    firmware = ""
+    while True:
+        try:
+            msg = mlog.recv_match(type=wanted)
+        except Exception as exc:  # a corrupt record: stop here, keep what was read
+            rejected["unparsable_tail"] = 1
+            notes.append(f"stopped at an unparsable record: {exc}")
+            break
+        if msg is None:
+            break
+        kind = msg.get_type()
+        counts[kind] = counts.get(kind, 0) + 1
+        d = msg.to_dict()
+        if kind == "IMU":
+            if int(d.get("I", 0)) != 0:
+                continue
+            t_us = _df_time_us(d)
+            last_imu_us = t_us
+            imu_rows.append((t_us, d["AccX"], d["AccY"], d["AccZ"], d["GyrX"], d["GyrY"], d["GyrZ"]))
+        elif kind == "ATT":
+            att_rows.append((_df_time_us(d), d["Roll"], d["Pitch"], d["Yaw"]))
+        elif kind == "GPS":
+            if int(d.get("I", 0)) != 0:
+                continue
+            if "T" in d:  # Copter 3.3: TimeMS is GPS-week time; T is the boot ms of arrival
+                t_us, key_us = int(d["T"]) * 1000, int(d["T"]) * 1000
+            elif "TimeUS" in d:
+                t_us = key_us = int(d["TimeUS"])
+            else:  # no boot time at all: time it by the preceding IMU record (SOURCES.md)
+                t_us, key_us = last_imu_us, -1
+            gps_rows.append({"t_us": t_us, "key_us": key_us, **d})
+        elif kind == "UBX3":
+            acc_by_key[(int(d["TimeMS"]) * 1000, int(d.get("Instance", 0)))] = (
+                float(d["hAcc"]),
+                float(d["vAcc"]),
+                float(d["sAcc"]),
+                NAN,
+            )
+        elif kind == "GPA":
+            acc_by_key[(int(d["TimeUS"]), int(d.get("I", 0)))] = (
+                float(d["HAcc"]),
+                float(d["VAcc"]),
+                float(d["SAcc"]),
+                _df_dop(d.get("VDop", NAN)),
+            )
+        elif kind == "MSG" and not firmware and str(d.get("Message", "")).startswith(("APM:", "ArduCopter", "Ardu")):
+            firmware = str(d["Message"])
+    if not imu_rows and not gps_rows:
+        raise LogError(f"{p}: no IMU or GPS records in this DataFlash log")
+    if firmware:
+        notes.append(f"firmware: {firmware}")
+    # the receiver's accuracy record for the same solution: same instance, logged within 20 ms
+    # (UBX3 of log171 sits 0-1 ms before its GPS record's T)
+    acc_items = sorted((k[0], v) for k, v in acc_by_key.items() if k[1] == 0)
+    acc_times_us = np.array([k for k, _ in acc_items], dtype=np.int64)
+    acc_values = [v for _, v in acc_items]
+    gnss: list[GnssGeodetic] = []
+    for d in gps_rows:
+        if d["t_us"] < 0:
+            rejected["gps_before_imu"] = rejected.get("gps_before_imu", 0) + 1
+            continue
+        h_acc, v_acc, s_acc, vdop = _nearest_accuracy(acc_times_us, acc_values, d["key_us"])
+        lat, lon, alt = float(d["Lat"]), float(d["Lng"]), float(d["Alt"])
+        if not (math.isfinite(lat) and math.isfinite(lon) and math.isfinite(alt)):
+            rejected["gps_non_finite"] = rejected.get("gps_non_finite", 0) + 1
+            continue
+        gnss.append(
+            GnssGeodetic(
+                t_us=int(d["t_us"]),
+                lat_deg=lat,
+                lon_deg=lon,
+                alt_m=alt,
+                vel_ned_mps=_vel_from_course(float(d["Spd"]), float(d["GCrs"]), float(d.get("VZ", NAN))),
+                fix_type=_fix_type(d["Status"]),
+                hdop=_df_dop(d.get("HDop", NAN)),
+                vdop=vdop,
+                h_acc_m=h_acc,
+                v_acc_m=v_acc,
+                vel_acc_mps=s_acc,
+                num_sats=int(d.get("NSats", -1)),
+            )
+        )
+    att_q = None
+    att_t: list[int] = []
+    if att_rows:
+        a = np.asarray(att_rows, dtype=np.float64)
+        att_t = [int(t) for t in a[:, 0]]
+        att_q = quat_wxyz_from_euler_zyx(np.radians(a[:, 1]), np.radians(a[:, 2]), np.radians(a[:, 3]))
+    return _build(
+        p, "bin", imu_rows, att_t, att_q, gnss,
+        origin=None, autopilot="ardupilot", counts=counts, rejected=rejected, notes=notes,
+    )  # fmt: skip
+
+
+def _nearest_accuracy(
+    times_us: IntArray, values: list[tuple[float, float, float, float]], t_us: int, tol_us: int = 20_000
+) -> tuple[float, float, float, float]:
+    if t_us < 0 or not len(times_us):
+        return (NAN, NAN, NAN, NAN)
+    i = int(np.searchsorted(times_us, t_us))
+    best = min((j for j in (i - 1, i) if 0 <= j < len(times_us)), key=lambda j: abs(int(times_us[j]) - t_us))
+    return values[best] if abs(int(times_us[best]) - t_us) <= tol_us else (NAN, NAN, NAN, NAN)
+
+
+def _df_dop(value: float) -> float:
+    """ArduPilot logs 99.99 (its UINT16 9999 "unknown DOP") before the first fix: unknown = NaN."""
+    v = float(value)
+    return NAN if not math.isfinite(v) or v >= 99.99 else v
+
+
+def _df_time_us(d: dict[str, Any]) -> int:
+    if "TimeUS" in d:
+        return int(d["TimeUS"])
+    return int(d["TimeMS"]) * 1000
+
+
+# ----------------------------------------------------------------------------------------------------
+# MAVLink telemetry log .tlog (also the service's own flight record)
+
+
+def _read_tlog(p: Path) -> LogData:
+    from pymavlink import mavutil
+
+    try:
+        mlog = mavutil.mavlink_connection(str(p), robust_parsing=True)
+    except Exception as exc:
+        raise LogError(f"{p}: cannot open as a telemetry log: {exc}") from exc
+    try:
+        return _tlog_from(p, mlog)
+    finally:
+        mlog.close()
+
+
+def _tlog_from(p: Path, mlog: Any) -> LogData:
+    counts: dict[str, int] = {}
+    rejected: dict[str, int] = {}
+    notes: list[str] = []
+    imu: dict[str, list[tuple[float, ...]]] = {"HIGHRES_IMU": [], "SCALED_IMU": [], "RAW_IMU": []}
+    att_euler: list[tuple[float, float, float, float]] = []
+    att_quat: list[tuple[float, float, float, float, float]] = []
+    gps: list[tuple[Any, float]] = []
+    offsets_us: list[float] = []  # record time minus message time, from the IMU stream
+    origin: Origin | None = None
+    autopilot: str | None = None
+    while True:
+        try:
+            msg = mlog.recv_msg()
+        except Exception as exc:
+            rejected["unparsable_tail"] = 1
+            notes.append(f"stopped at an unreadable record: {exc}")
+            break
+        if msg is None:
+            break
+        kind = msg.get_type()
+        counts[kind] = counts.get(kind, 0) + 1
+        if kind == "BAD_DATA":
+            continue
+        rec_us = float(getattr(msg, "_timestamp", NAN)) * 1e6
+        if kind == "HIGHRES_IMU":
+            imu[kind].append((msg.time_usec, msg.xacc, msg.yacc, msg.zacc, msg.xgyro, msg.ygyro, msg.zgyro))
+            if len(offsets_us) < 2000:
+                offsets_us.append(rec_us - msg.time_usec)
+        elif kind in ("SCALED_IMU", "RAW_IMU"):
+            t_us = msg.time_boot_ms * 1000 if kind == "SCALED_IMU" else msg.time_usec
+            imu[kind].append((t_us, msg.xacc, msg.yacc, msg.zacc, msg.xgyro, msg.ygyro, msg.zgyro))
+            if len(offsets_us) < 2000:
+                offsets_us.append(rec_us - t_us)
+        elif kind == "ATTITUDE":
+            att_euler.append((msg.time_boot_ms * 1000, msg.roll, msg.pitch, msg.yaw))
+        elif kind == "ATTITUDE_QUATERNION":
+            att_quat.append((msg.time_boot_ms * 1000, msg.q1, msg.q2, msg.q3, msg.q4))
+        elif kind == "GPS_RAW_INT":
+            gps.append((msg, rec_us))
+        elif kind == "GPS_GLOBAL_ORIGIN" and origin is None:
+            origin = Origin.from_deg(msg.latitude * 1e-7, msg.longitude * 1e-7, msg.altitude * 1e-3)
+        elif kind == "HEARTBEAT" and autopilot is None and msg.autopilot in _MAV_AUTOPILOT:
+            autopilot = _MAV_AUTOPILOT[msg.autopilot]
+    if counts.get("BAD_DATA"):
+        rejected["bad_data"] = counts["BAD_DATA"]
+
+    # one IMU stream only, the best one present (never mixed)
+    imu_rows: list[tuple[float, ...]] = []
+    if imu["HIGHRES_IMU"]:
+        imu_rows = imu["HIGHRES_IMU"]
+    elif imu["SCALED_IMU"] or imu["RAW_IMU"]:
+        kind = "SCALED_IMU" if imu["SCALED_IMU"] else "RAW_IMU"
+        if kind == "RAW_IMU" and autopilot != "ardupilot":
+            notes.append("RAW_IMU holds raw sensor counts on this autopilot; IMU not read")
+        else:  # milli-g and mrad/s (ArduPilot fills RAW_IMU in the same units as SCALED_IMU)
+            a = np.asarray(imu[kind], dtype=np.float64)
+            a[:, 1:4] *= G0_MPS2 * 1e-3
+            a[:, 4:7] *= 1e-3
+            imu_rows = [tuple(r) for r in a]
+            notes.append(f"IMU from {kind} (int16 milli-g / mrad/s: coarse, may clip)")
+
+    att_t: list[int] = []
+    att_q: FloatArray | None = None
+    if att_euler:
+        a = np.asarray(att_euler, dtype=np.float64)
+        att_t = [int(t) for t in a[:, 0]]
+        att_q = quat_wxyz_from_euler_zyx(a[:, 1], a[:, 2], a[:, 3])
+    elif att_quat:
+        a = np.asarray(att_quat, dtype=np.float64)
+        att_t = [int(t) for t in a[:, 0]]
+        att_q = a[:, 1:5]
+
+    offset_us = float(np.median(offsets_us)) if offsets_us else NAN
+    gnss: list[GnssGeodetic] = []
+    remapped = 0
+    for msg, rec_us in gps:
+        t_us = int(msg.time_usec)
+        by_record_us = rec_us - offset_us  # NaN when the record time or the IMU offset is unknown
+        if t_us > _UNIX_US_THRESHOLD:  # Unix time (ArduPilot sends GPS epoch time), not boot time
+            if not math.isfinite(by_record_us):
+                rejected["gps_no_boot_time"] = rejected.get("gps_no_boot_time", 0) + 1
+                continue
+            t_us = round(by_record_us)
+            remapped += 1
+        elif t_us == 0 and math.isfinite(by_record_us) and abs(by_record_us) > 1e6:
+            t_us = round(by_record_us)  # 0 = "no GPS time yet" on ArduPilot, unless boot really is now
+            remapped += 1
+        vel = None
+        if msg.vel != 65535 and msg.cog != 65535:
+            vel = _vel_from_course(msg.vel * 0.01, msg.cog * 0.01, NAN)  # no vertical velocity here
+        gnss.append(
+            GnssGeodetic(
+                t_us=t_us,
+                lat_deg=msg.lat * 1e-7,
+                lon_deg=msg.lon * 1e-7,
+                alt_m=msg.alt * 1e-3,
+                vel_ned_mps=vel,
+                fix_type=_fix_type(msg.fix_type),
+                hdop=_nan_if(msg.eph, 65535) * 0.01,
+                vdop=_nan_if(msg.epv, 65535) * 0.01,
+                h_acc_m=_nan_if(getattr(msg, "h_acc", 0), 0) * 1e-3,
+                v_acc_m=_nan_if(getattr(msg, "v_acc", 0), 0) * 1e-3,
+                vel_acc_mps=_nan_if(getattr(msg, "vel_acc", 0), 0) * 1e-3,
+                num_sats=-1 if msg.satellites_visible == 255 else int(msg.satellites_visible),
+            )
+        )
+    if remapped:
+        notes.append(f"{remapped} GPS_RAW_INT times were not boot time; placed by the record time stamps")
+    if gnss:
+        notes.append("GPS_RAW_INT has no vertical velocity: vel_ned_mps[2] is NaN")
+    if not imu_rows and not gnss:
+        raise LogError(f"{p}: no IMU or GPS messages in this telemetry log")
+    return _build(
+        p, "tlog", imu_rows, att_t, att_q, gnss,
+        origin=origin, autopilot=autopilot, counts=counts, rejected=rejected, notes=notes,
+    )  # fmt: skip
+
+
+# ----------------------------------------------------------------------------------------------------
+# PX4: .ulg (pyulog) and pyulog's CSV export
+
+Topics = dict[str, dict[str, FloatArray]]
+_PX4_TOPICS = ("sensor_combined", "vehicle_attitude", "vehicle_gps_position", "sensor_gps")
+
+
+def _read_ulg(p: Path) -> LogData:
+    from pyulog import ULog
+
+    try:
+        ulog = ULog(str(p), list(_PX4_TOPICS))
+    except Exception as exc:
+        raise LogError(f"{p}: not a readable ULog file: {exc}") from exc
+    topics: Topics = {}
+    for d in ulog.data_list:
+        if d.multi_id == 0 and d.name not in topics:
+            topics[d.name] = {k: np.asarray(v, dtype=np.float64) for k, v in d.data.items()}
+    return _from_px4_topics(p, "ulg", topics, ["read from .ulg through pyulog"])
+
+
+def _px4_csv_prefix_in(folder: Path) -> str:
+    found = sorted(folder.glob("*_sensor_combined_0.csv"))
+    if not found:
+        raise LogError(f"{folder}: no *_sensor_combined_0.csv in this folder (not a pyulog CSV export)")
+    return found[0].name[: -len("_sensor_combined_0.csv")]
+
+
+def _read_px4_csv_folder(folder: Path, prefix: str) -> LogData:
+    topics: Topics = {}
+    for topic in _PX4_TOPICS:
+        f = folder / f"{prefix}_{topic}_0.csv"
+        if f.exists():
+            topics[topic] = _read_csv_columns(f)
+    return _from_px4_topics(folder, "ulog-csv", topics, [f"pyulog CSV export, prefix {prefix}"])
+
+
+def _read_csv_columns(f: Path) -> dict[str, FloatArray]:
+    with f.open(newline="") as fh:
+        header = next(csv.reader(fh), None)
+        if not header:
+            raise LogError(f"{f}: empty CSV")
+        try:
+            data = np.loadtxt(fh, delimiter=",", dtype=np.float64, ndmin=2)
+        except ValueError as exc:
+            raise LogError(f"{f}: not a numeric CSV: {exc}") from exc
+    if data.size == 0:
+        data = np.zeros((0, len(header)))
+    if data.shape[1] != len(header):
+        raise LogError(f"{f}: {data.shape[1]} columns of data under {len(header)} names")
+    return {name.strip(): data[:, i] for i, name in enumerate(header)}
+
+
+def _col(t: dict[str, FloatArray], *names: str) -> FloatArray | None:
+    for n in names:
+        if n in t:
+            return t[n]
+    return None
+
+
+def _from_px4_topics(p: Path, fmt: str, topics: Topics, notes: list[str]) -> LogData:
+    counts = {k: len(next(iter(v.values()))) if v else 0 for k, v in topics.items()}
+    rejected: dict[str, int] = {}
+    sc = topics.get("sensor_combined")
+    if sc is None:
+        raise LogError(f"{p}: no sensor_combined topic")
+    need = ["timestamp"] + [f"gyro_rad[{i}]" for i in range(3)] + [f"accelerometer_m_s2[{i}]" for i in range(3)]
+    missing = [n for n in need if n not in sc]
+    if missing:
+        raise LogError(f"{p}: sensor_combined lacks {missing}")
+    imu_t = sc["timestamp"]  # the gyro's time; accelerometer_timestamp_relative is a few us at most
+    acc = np.stack([sc[f"accelerometer_m_s2[{i}]"] for i in range(3)], axis=1)
+    gyro = np.stack([sc[f"gyro_rad[{i}]"] for i in range(3)], axis=1)
+
+    att_t = np.zeros(0)
+    att_q = np.zeros((0, 4))
+    va = topics.get("vehicle_attitude")
+    if va is not None and "q[0]" in va:
+        att_t = va["timestamp"]
+        att_q = np.stack([va[f"q[{i}]"] for i in range(4)], axis=1)  # PX4: body->NED, w first
+
+    gnss: list[GnssGeodetic] = []
+    gp = topics.get("vehicle_gps_position", topics.get("sensor_gps"))
+    if gp is not None:
+        gnss = _px4_gnss(gp, rejected)
+    return _assemble(
+        p, fmt, imu_t, acc, gyro, att_t, att_q, gnss,
+        origin=None, autopilot="px4", counts=counts, rejected=rejected, notes=notes,
+    )  # fmt: skip
+
+
+def _px4_gnss(gp: dict[str, FloatArray], rejected: dict[str, int]) -> list[GnssGeodetic]:
+    n = len(gp["timestamp"])
+    nan = np.full(n, np.nan)
+
+    def get(*names: str, scale: float = 1.0) -> FloatArray:
+        c = _col(gp, *names)
+        return nan if c is None else c * scale
+
+    lat = _col(gp, "latitude_deg")
+    lat = get("lat", scale=1e-7) if lat is None else lat
+    lon = _col(gp, "longitude_deg")
+    lon = get("lon", scale=1e-7) if lon is None else lon
+    alt = _col(gp, "altitude_msl_m")
+    alt = get("alt", scale=1e-3) if alt is None else alt
+    vn, ve, vd = get("vel_n_m_s"), get("vel_e_m_s"), get("vel_d_m_s")
+    vel_ok = get("vel_ned_valid")
+    fix = get("fix_type")
+    h_acc, v_acc, s_acc = get("eph"), get("epv"), get("s_variance_m_s")
+    hdop, vdop = get("hdop"), get("vdop")
+    sats = get("satellites_used")
+    out: list[GnssGeodetic] = []
+    for i in range(n):
+        if not (np.isfinite(lat[i]) and np.isfinite(lon[i]) and np.isfinite(alt[i])):
+            rejected["gps_non_finite"] = rejected.get("gps_non_finite", 0) + 1
+            continue
+        vel = None
+        if (np.isnan(vel_ok[i]) or vel_ok[i] > 0) and np.isfinite(vn[i]) and np.isfinite(ve[i]):
+            vel = np.array([vn[i], ve[i], vd[i]])
+        out.append(
+            GnssGeodetic(
+                t_us=int(gp["timestamp"][i]),
+                lat_deg=float(lat[i]),
+                lon_deg=float(lon[i]),
+                alt_m=float(alt[i]),
+                vel_ned_mps=vel,
+                fix_type=_fix_type(fix[i]) if np.isfinite(fix[i]) else FixType.NO_FIX,
+                hdop=float(hdop[i]),
+                vdop=float(vdop[i]),
+                h_acc_m=float(h_acc[i]),
+                v_acc_m=float(v_acc[i]),
+                vel_acc_mps=float(s_acc[i]),
+                num_sats=int(sats[i]) if np.isfinite(sats[i]) else -1,
+            )
+        )
+    return out
+
+
+# ----------------------------------------------------------------------------------------------------
+# plain CSV of IMU samples
+
+
+def _read_plain_csv(p: Path) -> LogData:
+    cols = _read_csv_columns(p)
+    t_col = next((c for c in CSV_TIME_COLUMNS if c in cols), None)
+    if t_col is None:
+        raise LogError(f"{p}: no time column (one of {', '.join(CSV_TIME_COLUMNS)})")
+    n = len(cols[t_col])
+    triplets: dict[str, FloatArray] = {}
+    for quantity, (names, aliases) in CSV_IMU_COLUMNS.items():
+        for option in (names, aliases):
+            if all(c in cols for c in option):
+                triplets[quantity] = np.stack([cols[c] for c in option], axis=1)
+                break
+    if not triplets:
+        raise LogError(
+            f"{p}: no IMU columns; expected {', '.join(CSV_IMU_COLUMNS['acc'][0])} and/or "
+            f"{', '.join(CSV_IMU_COLUMNS['gyro'][0])}"
+        )
+    notes = [f"plain CSV, time column {t_col}"]
+    for quantity in CSV_IMU_COLUMNS:
+        if quantity not in triplets:
+            triplets[quantity] = np.full((n, 3), np.nan)
+            notes.append(f"no {quantity} columns: {quantity} is NaN")
+    return _assemble(
+        p, "csv", cols[t_col] * CSV_TIME_COLUMNS[t_col], triplets["acc"], triplets["gyro"],
+        np.zeros(0), np.zeros((0, 4)), [],
+        origin=None, autopilot=None, counts={"rows": n}, rejected={}, notes=notes, allow_nan_channel=True,
+    )  # fmt: skip
+
+
+def write_imu_csv(
+    path: str | Path, t_us: Iterable[int], acc_body_mps2: FloatArray, gyro_body_radps: FloatArray
+) -> None:
+    """Write IMU samples in the plain CSV form :func:`read_log` reads (used by tests and tools)."""
+    t = np.asarray(list(t_us), dtype=np.int64)
+    data = np.column_stack([t.astype(np.float64), acc_body_mps2, gyro_body_radps])
+    header = ",".join(["t_us", *CSV_IMU_COLUMNS["acc"][0], *CSV_IMU_COLUMNS["gyro"][0]])
+    fmt = ["%d"] + ["%.9g"] * 6
+    np.savetxt(path, data, delimiter=",", header=header, comments="", fmt=fmt)
