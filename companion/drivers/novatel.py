@@ -357,7 +357,8 @@ _ASCII_FULL = re.compile(rb"#([\x20-\x29\x2b-\x7e]{1,1022})\*([0-9a-fA-F]{8})\r?
 _ASCII_PARTIAL = re.compile(rb"#[\x20-\x29\x2b-\x7e]{0,1022}(?:\*[0-9a-fA-F]{0,7})?\Z")
 _RESP_FULL = re.compile(rb"<([\x20-\x7e]{0,200})\r?\n")
 _RESP_PARTIAL = re.compile(rb"<[\x20-\x7e]{0,200}\r?\Z")
-_STARTS = re.compile(rb"\xaa\x44\x12|[#<]")
+# a command prompt such as [COM1] is consumed silently, it is not garbage
+_STARTS = re.compile(rb"\xaa\x44\x12|[#<]|\[[A-Z0-9_]{1,16}\]")
 
 
 class NovatelParser:
@@ -455,6 +456,8 @@ class NovatelParser:
                     out.append(Response(text.split(b";", 1)[-1].decode("ascii")))
                     continue
                 self._emit(out, h, rec, b"")
+            elif lead == 0x5B:  # '[' prompt
+                pos = m.end()
             else:  # '<' abbreviated response
                 rm = _RESP_FULL.match(buf, pos)
                 if rm is None:

@@ -485,6 +485,9 @@ class NmeaSource(SensorSource):
         self.mapper.reset()
         self._tod.reset()
 
+    async def setup(self, link: SerialLink) -> None:
+        self.configured = True  # nothing to send: NMEA receivers are set up with their vendors' tools
+
     def _on_data(self, chunk: bytes, arrival_us: int) -> None:
         sentences = self.parser.feed(chunk)
         self._bytes += len(chunk)
