@@ -55,10 +55,11 @@ KNOWN_WINDOWS_S: dict[str, tuple[float, float]] = {
 }
 
 # Stretches where the vehicle sits still on the ground (for the Allan analysis), same clock.
-# log171: IMU from boot 11.46 s until the 2 s arming hole at 72.6 s; we stop at 70 s (SOURCES.md: on
-# the ground until ~80 s). The other logs have no still stretch longer than a few seconds.
+# log171 (measured, 2 s bins): handled until 28 s (gyro std up to 0.3 rad/s), then still, disarmed, until
+# the 2 s arming hole at 72.6 s (gyro std 0.0005 rad/s, accel std 0.01 m/s^2). The other logs have no
+# still stretch longer than a few seconds.
 KNOWN_STATIC_WINDOWS_S: dict[str, tuple[float, float]] = {
-    "ardupilot-copter-quad-ac33dev-2015-log171": (11.46, 70.0),
+    "ardupilot-copter-quad-ac33dev-2015-log171": (28.5, 72.5),
 }
 
 # Plain CSV: one time column (first match wins) and at least one full triplet of IMU columns.
