@@ -195,6 +195,8 @@ class NavFilter:
         self._gyro_raw = np.zeros(3)
         self._q_dt = -1.0
         self._Q_base = np.zeros((n, n))
+        self._Q_base_att = np.zeros((n, n))
+        self._q_att = 0.0
         self._Qn = np.zeros((M.N_NOISE, M.N_NOISE))
         self._dop_mode = Mode.NORMAL
         self._forced_outage = False
@@ -355,6 +357,8 @@ class NavFilter:
         Q[M.GYR_B, M.GYR_B] = cfg.gyro_bias_rw**2 * dt * i3  # eq. (20)
         self._Q_base = Q
         self._q_att = 0.25 * qg * dt
+        self._Q_base_att = Q.copy()
+        self._Q_base_att[M.QUAT, M.QUAT] = self._q_att * np.eye(4)
         qn = np.zeros(M.N_NOISE)
         qn[M.NOISE_ACC] = qa / dt  # per-sample white noise of the measured specific force
         qn[M.NOISE_GYR] = qg / dt
@@ -365,9 +369,16 @@ class NavFilter:
         self._q_dt = dt
 
     def _quat_q(self, q: FloatArray, att_var: float) -> FloatArray:
+        """Quaternion block of Q: 0.25 σ_g² dt Ξ Ξ^T (= (I - q q^T)) plus the jitter along q."""
         qq = np.outer(q, q)
         out: FloatArray = att_var * (np.eye(4) - qq) + self.config.quat_jitter * qq
         return out
+
+    def _additive_Q(self, q: FloatArray) -> FloatArray:
+        """Q of the additive form for the cached dt: base (with 0.25 σ_g² dt I on q) + rank-1 term."""
+        Q = self._Q_base_att.copy()
+        Q[M.QUAT, M.QUAT] += (self.config.quat_jitter - self._q_att) * np.outer(q, q)
+        return Q
 
     def predict(self, imu: ImuSample) -> None:
         """Eqs. (12)-(20): propagate mean and covariance to ``imu.t_us`` with one IMU sample.
@@ -380,8 +391,15 @@ class NavFilter:
         if not self._initialized:
             self._reject_imu("not initialised")
             return
-        acc, gyro = _vec3(imu.acc_body_mps2), _vec3(imu.gyro_body_radps)
-        if acc is None or gyro is None:
+        acc, gyro = imu.acc_body_mps2, imu.gyro_body_radps
+        if not (
+            type(acc) is np.ndarray and type(gyro) is np.ndarray and acc.shape == (3,) and gyro.shape == (3,)
+        ):
+            acc, gyro = _vec3(acc), _vec3(gyro)  # slow path: lists, other dtypes, bad shapes
+            if acc is None or gyro is None:
+                self._reject_imu("non-finite or malformed sample")
+                return
+        elif not math.isfinite(float(acc.sum()) + float(gyro.sum())):
             self._reject_imu("non-finite or malformed sample")
             return
         dt = (int(imu.t_us) - self._t_us) * 1e-6
@@ -432,9 +450,7 @@ class NavFilter:
                         rate_corr_body_radps=rate_corr, acc_corr_ned_mps2=acc_corr,
                     )
 
-                Q = self._Q_base.copy()
-                Q[M.QUAT, M.QUAT] = self._quat_q(x[M.QUAT], self._q_att)
-                x_new, P_new = predict_additive(x, P, f, Q, self._sp, M.state_mean)
+                x_new, P_new = predict_additive(x, P, f, self._additive_Q(x[M.QUAT]), self._sp, M.state_mean)
         except FilterFault:
             self.faults += 1
             raise

@@ -90,11 +90,12 @@ def dcm_batch(q: FloatArray) -> FloatArray:
 
 def rotate_batch(q: FloatArray, v: FloatArray) -> FloatArray:
     """Rows ``C(q_i) v_i`` (v ``(N,3)`` or ``(3,)``)."""
-    c = dcm_batch(q)
+    n = q.shape[0]
+    qq = (q[:, :, None] * q[:, None, :]).reshape(n, 16)
     if v.ndim == 1:
-        out: FloatArray = c @ v
+        out: FloatArray = qq @ (_LEVER_TENSOR @ v)
         return out
-    out = np.einsum("nij,nj->ni", c, v)
+    out = (qq[:, :, None] * v[:, None, :]).reshape(n, 48) @ _ROT_TRILIN
     return out
 
 
@@ -178,31 +179,70 @@ def propagate(
     - biases: eqs. (9), (11), (20): constant over the step, plus the noise increments ``W`` (augmented).
 
     ``W`` ``(N, 15)`` holds the process-noise rows of the augmented form (None: additive form).
+    The products are written as outer products times constant tensors (``_XI_BILIN``, ``_CROSS_BILIN``,
+    ``_ROT_TRILIN``): a handful of numpy calls per step for the whole batch (the hot path).
     """
+    n = X.shape[0]
     wbar = gyro_body_radps - X[:, GYR_B]  # Lau et al. eq. (17)
     if rate_corr_body_radps is not None:
         wbar = wbar - rate_corr_body_radps
     if W is not None:
         wbar = wbar - W[:, NOISE_GYR]
     theta = wbar * dt_s
+    # exp(θ) = [cos(|θ|/2), sin(|θ|/2)/|θ| θ] (eqs. (15)-(16) integrated exactly at constant rate)
+    half = 0.5 * np.sqrt(np.einsum("ij,ij->i", theta, theta))
+    k = np.sin(half) / np.maximum(half, 1e-300) * 0.5
     q = X[:, QUAT]
-    a_bar = corrected_acc(X, acc_body_mps2, awnb, accel_scale, None if W is None else W[:, NOISE_ACC])
-    a_mid = a_bar + 0.5 * cross_batch(theta, a_bar)
-    acc_ned = rotate_batch(q, a_mid) + grav_ned_mps2  # Lau et al. eq. (13)
+    # q ⊗ [c, u] = c q + Ξ(q) u
+    q_new = np.cos(half)[:, None] * q + (q[:, :, None] * (theta * k[:, None])[:, None, :]).reshape(n, 12) @ _XI_BILIN
+    q_new /= np.sqrt(np.einsum("ij,ij->i", q_new, q_new))[:, None]
+    if accel_scale:
+        a_bar = acc_body_mps2 * (1.0 + X[:, ACC_W]) - X[:, ACC_B]  # AS variant of eq. (10)
+    else:
+        a_bar = acc_body_mps2 - X @ (_SEL_AB_AW if awnb else _SEL_AB)  # Lau et al. eq. (10)
+    if W is not None:
+        a_bar = a_bar - W[:, NOISE_ACC]  # n_b
+    a_mid = a_bar + (theta[:, :, None] * a_bar[:, None, :]).reshape(n, 9) @ _CROSS_BILIN
+    # C_b^n(q) a_mid, eq. (14) as a trilinear form in (q, q, a)
+    acc_ned = ((q[:, :, None] * q[:, None, :]).reshape(n, 16, 1) * a_mid[:, None, :]).reshape(n, 48) @ _ROT_TRILIN
+    acc_ned += grav_ned_mps2  # Lau et al. eq. (13)
     if acc_corr_ned_mps2 is not None:
-        acc_ned = acc_ned + acc_corr_ned_mps2
-    out = np.empty_like(X)
+        acc_ned += acc_corr_ned_mps2
+    out = X.copy()  # eqs. (8), (11), (19): biases carried over
     v = X[:, VEL]
     v_new = v + acc_ned * dt_s
     out[:, VEL] = v_new
-    out[:, POS] = X[:, POS] + (0.5 * dt_s) * (v + v_new)
-    out[:, QUAT] = normalize_rows(quat_right_multiply(q, quat_exp_batch(theta)))  # eqs. (15)-(16)
-    out[:, 10:19] = X[:, 10:19]  # eqs. (8), (11), (19): biases carried over
+    out[:, POS] += (v + v_new) * (0.5 * dt_s)
+    out[:, QUAT] = q_new
     if W is not None:
         out[:, ACC_B] += W[:, NOISE_ACC_B]
         out[:, ACC_W] += W[:, NOISE_ACC_W]
         out[:, GYR_B] += W[:, NOISE_GYR_B]
     return out
+
+
+def _build_tensors() -> tuple[FloatArray, FloatArray, FloatArray, FloatArray]:
+    xi = np.zeros((12, 4))  # Ξ(q) u = vec(q u^T) @ xi
+    for i in range(4):
+        e = np.zeros(4)
+        e[i] = 1.0
+        r = quat_right_multiply(np.zeros((3, 4)) + e, np.hstack([np.zeros((3, 1)), np.eye(3)]))
+        for j in range(3):
+            xi[3 * i + j] = r[j]  # e_i ⊗ [0, e_j]
+    cr = np.zeros((9, 3))  # 0.5 θ × a = vec(θ a^T) @ cr
+    for i, j, kk, sgn in ((0, 1, 2, 1), (1, 2, 0, 1), (2, 0, 1, 1), (1, 0, 2, -1), (2, 1, 0, -1), (0, 2, 1, -1)):
+        cr[3 * i + j, kk] = 0.5 * sgn
+    rot = np.zeros((48, 3))  # C(q) a = vec(q q^T a^T) @ rot
+    for i in range(4):
+        for j in range(4):
+            for kk in range(3):
+                for r_ in range(3):
+                    rot[(4 * i + j) * 3 + kk, r_] = _DCM_QUAD[4 * i + j, 3 * r_ + kk]
+    lever = np.zeros((16, 3, 3))  # C(q) r = vec(q q^T) @ (lever @ r)
+    for r_ in range(3):
+        for kk in range(3):
+            lever[:, r_, kk] = _DCM_QUAD[:, 3 * r_ + kk]
+    return xi, cr, rot, lever
 
 
 def state_mean(X: FloatArray, Wm: FloatArray) -> FloatArray:
@@ -249,3 +289,10 @@ def h_attitude(X: FloatArray, q_meas_wxyz: FloatArray) -> FloatArray:
 # p ⊗ q = L(p) q
 _IDX_L = np.array([[0, 1, 2, 3], [1, 0, 3, 2], [2, 3, 0, 1], [3, 2, 1, 0]])
 _SGN_L = np.array([[1.0, -1, -1, -1], [1, 1, -1, 1], [1, 1, 1, -1], [1, -1, 1, 1]])
+
+
+_SEL_AB = np.zeros((N_STATE, 3))
+_SEL_AB[ACC_B] = np.eye(3)
+_SEL_AB_AW = _SEL_AB.copy()
+_SEL_AB_AW[ACC_W] = np.eye(3)
+_XI_BILIN, _CROSS_BILIN, _ROT_TRILIN, _LEVER_TENSOR = _build_tensors()

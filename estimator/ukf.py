@@ -16,6 +16,7 @@
 
 from __future__ import annotations
 
+import math
 from collections.abc import Callable
 from dataclasses import dataclass
 from typing import cast
@@ -62,7 +63,7 @@ def cholesky_lower(a: FloatArray, where: str) -> FloatArray:
         c = np.linalg.cholesky(a)
     except np.linalg.LinAlgError as exc:
         raise FilterFault(where, "covariance not positive definite") from exc
-    if not np.isfinite(c).all():
+    if not math.isfinite(float(c[-1, -1])):  # NaN input propagates to the last pivot
         raise FilterFault(where, "non-finite covariance")
     return cast(FloatArray, c)
 
@@ -70,7 +71,7 @@ def cholesky_lower(a: FloatArray, where: str) -> FloatArray:
 class SigmaPoints:
     """Scaled sigma points of van der Merwe: ``lambda = alpha^2 (n + kappa) - n``."""
 
-    __slots__ = ("Wc", "Wm", "_buf", "alpha", "beta", "gamma", "kappa", "lam", "n")
+    __slots__ = ("Wc", "Wm", "alpha", "beta", "gamma", "kappa", "lam", "n")
 
     def __init__(self, n: int, alpha: float = 1.0, beta: float = 2.0, kappa: float = 0.0) -> None:
         if n < 1:
@@ -88,7 +89,6 @@ class SigmaPoints:
         wc[0] = lam / (n + lam) + (1.0 - alpha * alpha + beta)
         self.Wm: FloatArray = wm
         self.Wc: FloatArray = wc
-        self._buf: FloatArray = np.empty((2 * n + 1, n))
 
     @property
     def num_points(self) -> int:
@@ -98,11 +98,12 @@ class SigmaPoints:
         """Rows ``(2n+1, n)`` of eqs. (23)-(24); a new array (safe to keep)."""
         L = cholesky_lower(P, where)
         gLt = self.gamma * L.T  # row i of L^T is column i of L: the i-th sigma direction
-        X = self._buf
+        n = self.n
+        X = np.empty((2 * n + 1, n))
         X[0] = x
-        np.add(x, gLt, out=X[1 : self.n + 1])
-        np.subtract(x, gLt, out=X[self.n + 1 :])
-        return X.copy()
+        np.add(x, gLt, out=X[1 : n + 1])
+        np.subtract(x, gLt, out=X[n + 1 :])
+        return X
 
 
 def _default_mean(X: FloatArray, Wm: FloatArray) -> FloatArray:
@@ -284,5 +285,6 @@ def update_augmented(
 
 
 def _check_finite(x: FloatArray, P: FloatArray, where: str) -> None:
-    if not (np.isfinite(x).all() and np.isfinite(P).all()):
+    # one reduction each: any NaN/inf element makes the sum non-finite
+    if not math.isfinite(float(x.sum()) + float(P.sum())):
         raise FilterFault(where, "non-finite state or covariance")
