@@ -11,7 +11,9 @@ States (:class:`Health`):
   longer than the timeout (sensor time), or ``gate_failures`` consecutive innovation-gate failures.
 - ``RECOVERING``: quality figures are good again; fixes are tested against the inertial solution.
   Only after ``recover_s`` of consecutive gated fixes does the state return to ``NORMAL``
-  (hysteresis). Good-quality fixes that keep failing the gate for ``jump_after_s`` are the GNSS
+  (hysteresis). Fixes are fused through the gate meanwhile, so the estimate converges onto the
+  returned GNSS before the autopilot is switched back to it. Good-quality fixes that keep failing
+  the gate for ``jump_after_s`` are the GNSS
   being right and the inertial solution having drifted: the machine asks for a *jump*
   (:attr:`Decision.jump`: re-initialise the position on the fix and increment reset_counter) and
   stays in ``RECOVERING`` so the new solution must still prove itself.
@@ -87,8 +89,7 @@ class Transition:
 class Decision:
     """What the service must do with one fix."""
 
-    fuse: bool  # fuse it (through the gate) into the filter
-    test: bool  # compute its gate result (dry run) and report it with :meth:`OutageDetector.gate_result`
+    fuse: bool  # fuse it through the gate, then report the outcome with :meth:`OutageDetector.gate_result`
     jump: bool = False  # re-initialise the position on this fix, increment reset_counter
     transitions: list[Transition] = field(default_factory=list)
 
@@ -112,7 +113,7 @@ class OutageDetector:
         t = fix.t_us
         fails = quality_failures(fix, self.cfg) if failures is None else failures
         self.last_fix_us = t if self.last_fix_us is None else max(self.last_fix_us, t)
-        d = Decision(fuse=False, test=False)
+        d = Decision(fuse=False)
         if self.state is Health.WAITING:
             if not fails:
                 self._go(t, Health.NORMAL, "first good fix", d)
@@ -126,15 +127,14 @@ class OutageDetector:
             self._go(t, Health.RECOVERING, "fix quality good again", d)
             self._good_since_us = None
             self._bad_gate_since_us = None
-        if self.state is Health.NORMAL:
-            d.fuse = True
-        else:  # RECOVERING: test it against the inertial solution first
-            d.test = True
+        # NORMAL, and RECOVERING: fused through the gate, so the estimate converges onto the returned
+        # GNSS while the autopilot still flies on external navigation; a fix the gate refuses is not taken
+        d.fuse = True
         return d
 
     def gate_result(self, t_us: int, passed: bool, detail: str = "") -> Decision:
-        """The chi-square gate outcome of the fix at ``t_us`` (fused in NORMAL, tested in RECOVERING)."""
-        d = Decision(fuse=False, test=False)
+        """The chi-square gate outcome of the fix at ``t_us`` (after fusing it through the gate)."""
+        d = Decision(fuse=False)
         if self.state is Health.NORMAL:
             if passed:
                 self._gate_fail_streak = 0
@@ -148,7 +148,6 @@ class OutageDetector:
                 self._bad_gate_since_us = None
                 if self._good_since_us is None:
                     self._good_since_us = t_us
-                d.fuse = True  # converge onto the returned GNSS while the autopilot is still on ext-nav
                 if t_us - self._good_since_us >= int(self.cfg.recover_s * 1e6):
                     self._go(t_us, Health.NORMAL, f"GNSS consistent for {self.cfg.recover_s:g} s", d)
             else:
@@ -169,7 +168,7 @@ class OutageDetector:
             return []
         silent_us = t_us - self.last_fix_us
         if silent_us > int(self.cfg.gps_timeout_s * 1e6):
-            d = Decision(fuse=False, test=False)
+            d = Decision(fuse=False)
             self._go(t_us, Health.OUTAGE, f"no GPS fix for {silent_us / 1e6:.1f} s", d)
             return d.transitions
         return []

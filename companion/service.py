@@ -1,0 +1,1110 @@
+"""The navigation service: MAVLink in, UKF, outage logic, estimates out.
+
+Two layers:
+
+- :class:`Core` is sans-I/O. It is fed parsed pymavlink messages (``on_message``), direct-sensor
+  samples (``on_direct_sample``) and the host clock (``tick``), and emits message objects through
+  ``emit(dest, msg)`` with ``dest`` one of ``"autopilot"``, ``"gcs"``, ``"all"`` or a link name.
+  Estimation runs on sensor time only (the autopilot's ``t_us``), so a replay at any speed gives the
+  same estimates; the host clock is used only for liveness (IMU stopped, stream re-requests,
+  command retries, heartbeats).
+- :class:`Service` wires it to asyncio: one TaskGroup, a :class:`companion.links.Link` per link,
+  a bounded drop-oldest queue between the transports and the core, the flight recorder, routing
+  between the ground station and the autopilot, signals and systemd notification.
+
+Behaviour (issue 4; protocols.md sections 1, 2 and 6):
+
+- Streams are requested with MAV_CMD_SET_MESSAGE_INTERVAL once the autopilot is heard, and again
+  when one stops; GPS_GLOBAL_ORIGIN with MAV_CMD_REQUEST_MESSAGE until known. If the autopilot has
+  none ``frames.origin_wait_s`` after the first good fix, SET_GPS_GLOBAL_ORIGIN from that fix. A later
+  different origin from the autopilot re-bases the estimate (filter re-initialised, reset_counter).
+- Frames: local NED about that origin; ``estimator.geodesy`` convention ``ardupilot`` when the
+  autopilot is ArduPilot, ``wgs84`` otherwise (PX4's map projection is close to the exact tangent
+  plane at short range).
+- The filter is initialised from the first good fix and the latest attitude; it predicts on every
+  IMU sample, fuses ATTITUDE(_QUATERNION) and each new GPS fix (de-duplicated on ``time_usec``)
+  through a chi-square gate. GPS_RAW_INT has only horizontal velocity (vel, cog): with
+  ``filter.gps_velocity = "horizontal"`` its vertical component is set to the filter's own predicted
+  vertical velocity (a zero innovation: no information), with ``"none"`` only the position is fused.
+  The GNSS lever arm is applied here (antenna -> IMU with the current attitude), so it is live-tunable.
+- GNSS health is :class:`companion.outage.OutageDetector`. In OUTAGE the filter's outage set is forced
+  and GNSS is *not* fused at all (a jammed receiver's solution is not information); in RECOVERING
+  fixes are fused through the gate (the estimate converges onto the GNSS while the autopilot still
+  flies on external navigation), and only after ``outage.recover_s`` of consistent fixes plus
+  ``ekf_source.guard_s`` does MAV_CMD_SET_EKF_SOURCE_SET switch the autopilot back.
+- Estimates (VISION_POSITION_ESTIMATE, VISION_SPEED_ESTIMATE, optionally ODOMETRY) are stamped with
+  the IMU sample time, at ``output.rate_hz`` of sensor time, from the moment the filter runs, through
+  outages; never when the IMU stream has stopped (host time) and never non-finite.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import dataclasses
+import math
+import signal
+import time
+from collections import Counter, deque
+from collections.abc import Callable
+from typing import Any
+
+import numpy as np
+from pymavlink.dialects.v20 import ardupilotmega as mav2
+
+from companion.config import Config
+from companion.mavio import (
+    ATT_TYPES,
+    GPS_TYPES,
+    IMU_TYPES,
+    MSG_ID,
+    DecodeError,
+    Encoder,
+    Outputs,
+    decode_attitude,
+    decode_gps,
+    decode_imu,
+    decode_origin,
+    imu_time_us,
+    rot_ned_from_body,
+    state_is_finite,
+)
+from companion.outage import Health, OutageConfig, OutageDetector, Transition, is_zero_fix, quality_failures
+from companion.params import ParamServer, ParamValue
+from companion.timebase import TimeMapper, UnixMapper
+from estimator.filter import FilterConfig, FilterFault, NavFilter
+from estimator.geodesy import Origin, fix_from_geodetic
+from estimator.types import AttitudeSample, FixType, FusionReport, GnssFix, GnssGeodetic, ImuSample, NavState
+
+Emit = Callable[[str, Any], None]
+
+# NAMED_VALUE_FLOAT "MODE" values (read by sitl.replay's live status)
+MODE_VALUE = {Health.NORMAL: 0.0, Health.OUTAGE: 1.0, Health.WAITING: 2.0, Health.RECOVERING: 3.0}
+
+SEV = {"emergency": 0, "alert": 1, "critical": 2, "error": 3, "warning": 4, "notice": 5, "info": 6, "debug": 7}
+
+
+def _chi2_ppf(p: float, dof: int) -> float:
+    from scipy.stats import chi2
+
+    return float(chi2.ppf(p, dof))
+
+
+def filter_config_from(cfg: Config, base: FilterConfig | None = None) -> FilterConfig:
+    """The estimator configuration: the preset, with the service's non-zero overrides."""
+    preset = cfg["filter.preset"]
+    fc = base or (FilterConfig.paper() if preset == "paper" else FilterConfig.benchmark() if preset == "benchmark"
+                  else FilterConfig())
+    changes: dict[str, object] = {"dop_threshold": float(cfg["outage.dop_threshold"]),
+                                  "lever_arm_body_m": (0.0, 0.0, 0.0)}  # the lever arm is applied by the service
+    for key, field_name in (
+        ("filter.gnss_pos_h_noise_m", "gnss_pos_h_sigma_m"),
+        ("filter.gnss_pos_v_noise_m", "gnss_pos_v_sigma_m"),
+        ("filter.gnss_vel_noise_mps", "gnss_vel_sigma_mps"),
+        ("filter.outage_pos_noise_m", "gnss_outage_pos_sigma_m"),
+        ("filter.accel_noise_density", "acc_noise_density"),
+        ("filter.gyro_noise_density", "gyro_noise_density"),
+        ("filter.attitude_rp_noise_rad", "att_sigma_rp_rad"),
+        ("filter.attitude_yaw_noise_rad", "att_sigma_yaw_rad"),
+    ):
+        v = float(cfg[key])
+        if v > 0.0:
+            changes[field_name] = v
+    return fc.replace(**changes)
+
+
+class Core:
+    """Sans-I/O service core (see the module docstring)."""
+
+    def __init__(self, cfg: Config, log: Any, emit: Emit, notifier: Any = None) -> None:
+        self.cfg = cfg
+        self.log = log
+        self._emit = emit
+        self.notifier = notifier
+        self.counters: Counter[str] = Counter()
+        self.params = ParamServer(cfg)
+        self.enc = Encoder(int(cfg["mavlink.sysid"]) or 1, int(cfg["mavlink.compid"]))
+        # autopilot identity
+        self.ap_sysid: int | None = int(cfg["mavlink.sysid"]) or None
+        self.ap_compid = int(cfg["mavlink.autopilot_compid"])
+        self.ap_kind: str | None = None  # "ardupilot" / "px4" / "other"
+        self.ap_heard_host_us: int | None = None
+        # time
+        self.unix = UnixMapper()
+        self.mapper = TimeMapper()
+        self._timesync_sent: deque[int] = deque(maxlen=8)
+        # inputs
+        self.direct_imu = cfg["inputs.imu"] != "mavlink"
+        self.direct_gps = cfg["inputs.gps"] != "mavlink"
+        self.imu_kind: str | None = None if cfg["inputs.imu_message"] == "auto" else cfg["inputs.imu_message"]
+        self.att_kind: str | None = (None if cfg["inputs.attitude_message"] == "auto"
+                                     else cfg["inputs.attitude_message"])
+        self.last_imu_us: int | None = None
+        self.last_imu_host_us: int | None = None
+        self.imu_alive = False
+        self.imu_count = 0
+        self.last_att: AttitudeSample | None = None
+        self.last_gps_time: dict[int, int] = {}
+        self.last_geodetic: GnssGeodetic | None = None
+        self.first_good_geo: GnssGeodetic | None = None
+        self.last_good_fix: GnssFix | None = None
+        self.last_fix_host_us: int | None = None
+        # frame
+        self.origin: Origin | None = None
+        self.origin_source = ""
+        self.convention: str = "wgs84"
+        self._origin_req_host_us: int | None = None
+        # estimator
+        self.fcfg = filter_config_from(cfg)
+        self.filter: NavFilter | None = None
+        self.reset_counter = 0
+        self.last_state: NavState | None = None
+        self.last_nis: float = math.nan
+        self._gate_cache: dict[int, float] = {}
+        for dof in (1, 2, 3):  # scipy's import and first call take a while: not on the estimation path
+            self.gate(dof)
+        self._next_emit_us: int | None = None
+        self._last_emit_pos: np.ndarray | None = None
+        self.estimates_sent = 0
+        # health and source sets
+        self.detector = OutageDetector(self._outage_config())
+        self._ekf_want: int | None = None
+        self._ekf_acked: int | None = None
+        self._ekf_pending: dict[str, Any] | None = None
+        self._switch_back_due_us: int | None = None
+        # liveness (host time)
+        self.seen_host_us: dict[str, int] = {}
+        self._requested_host_us: dict[str, int] = {}
+        self._next_hb_us = 0
+        self._next_diag_us = 0
+        self._next_timesync_us = 0
+        self._next_stats_us = 0
+        self._last_watchdog_us = 0
+        cfg.on_change(self._config_changed)
+
+    # ==================================================================== helpers
+    def emit(self, dest: str, msg: Any) -> None:
+        if self.ap_sysid is None:  # never send before the vehicle's sysid is known (never as 255)
+            self.counters["tx_before_sysid"] += 1
+            return
+        self._emit(dest, msg)
+
+    def text(self, severity: str, text: str) -> None:
+        """STATUSTEXT to the autopilot and the ground station, and a log line."""
+        self.log.info("statustext", severity=severity, text=text)
+        for m in self.enc.statustext(SEV[severity], text):
+            self.emit("all", m)
+
+    def reject(self, reason: str, **kw: Any) -> None:
+        """Count a rejected input; log the 1st, 10th, 100th, ... occurrence of each reason."""
+        self.counters[reason] += 1
+        n = self.counters[reason]
+        if n == 1 or math.log10(n).is_integer():
+            self.log.warning("input_rejected", reason=reason, count=n, **kw)
+
+    def _outage_config(self) -> OutageConfig:
+        c = self.cfg
+        return OutageConfig(
+            dop_threshold=c["outage.dop_threshold"], min_fix_type=c["outage.min_fix_type"],
+            min_satellites=c["outage.min_satellites"], max_h_acc_m=c["outage.max_h_acc_m"],
+            max_v_acc_m=c["outage.max_v_acc_m"], max_vel_acc_mps=c["outage.max_vel_acc_mps"],
+            gps_timeout_s=c["outage.gps_timeout_s"], gate_failures=c["outage.gate_failures"],
+            recover_s=c["outage.recover_s"], jump_after_s=c["outage.jump_after_s"],
+        )
+
+    def _config_changed(self, path: str) -> None:
+        self.detector.cfg = self._outage_config()
+        if path == "outage.gate_probability":
+            self._gate_cache.clear()
+        if path.startswith("filter.") or path == "outage.dop_threshold":
+            new = filter_config_from(self.cfg, self.fcfg)
+            NavFilter._validate_config(new)
+            self.fcfg = new
+            if self.filter is not None:
+                # NavFilter reads its public ``config`` at each update (noise, R, eq. (25) threshold);
+                # the IMU noise tables follow at the next change of the IMU interval.
+                self.filter.config = dataclasses.replace(new, origin_lat_rad=self.filter.config.origin_lat_rad)
+        self.log.info("config_changed", key=path, value=self.cfg[path])
+
+    def gate(self, dof: int) -> float:
+        g = self._gate_cache.get(dof)
+        if g is None:
+            g = self._gate_cache[dof] = _chi2_ppf(float(self.cfg["outage.gate_probability"]), dof)
+        return g
+
+    @property
+    def ekf_switching(self) -> bool:
+        mode = self.cfg["ekf_source.switch"]
+        return mode == "on" or (mode == "auto" and self.ap_kind == "ardupilot")
+
+    @property
+    def health(self) -> Health:
+        return self.detector.state
+
+    # ==================================================================== inputs
+    def on_message(self, msg: Any, host_us: int, link: str = "autopilot") -> None:
+        """One parsed message from a link (the autopilot's, or the GCS's for what is addressed to us)."""
+        kind = msg.get_type()
+        if kind == "BAD_DATA":
+            self.reject("bad_data", link=link)
+            return
+        if link != "autopilot":
+            self._on_service_message(msg, host_us, link)
+            return
+        src_sys, src_comp = msg.get_srcSystem(), msg.get_srcComponent()
+        if kind == "HEARTBEAT":
+            self._on_heartbeat(msg, host_us)
+            return
+        if self.ap_sysid is None and src_comp == self.ap_compid and kind in MSG_ID:
+            self._learn_autopilot(src_sys, src_comp, host_us, kind="other")
+        if self.ap_sysid is not None and src_sys != self.ap_sysid:
+            if kind in MSG_ID:
+                self.reject("other_system", sysid=src_sys)
+            return
+        self.seen_host_us[kind] = host_us
+        try:
+            if kind in IMU_TYPES:
+                if not self.direct_imu:
+                    self._on_mav_imu(msg, host_us)
+            elif kind in ATT_TYPES:
+                if not self.direct_imu:
+                    self._on_mav_attitude(msg)
+            elif kind in GPS_TYPES:
+                if not self.direct_gps:
+                    self._on_mav_gps(msg, host_us)
+            elif kind == "GPS_GLOBAL_ORIGIN":
+                self._on_origin(decode_origin(msg))
+            elif kind == "SYSTEM_TIME":
+                self.unix.observe_system_time(int(msg.time_unix_usec), int(msg.time_boot_ms))
+                self.mapper.observe(host_us, int(msg.time_boot_ms) * 1000)
+            elif kind == "TIMESYNC":
+                self._on_timesync(msg, host_us, link)
+            elif kind == "COMMAND_ACK":
+                self._on_command_ack(msg)
+            else:
+                self._on_service_message(msg, host_us, link)
+        except DecodeError as exc:
+            self.reject(str(exc).split(":")[0] + "_rejected", detail=str(exc))
+
+    def _on_heartbeat(self, msg: Any, host_us: int) -> None:
+        if msg.autopilot == mav2.MAV_AUTOPILOT_INVALID or msg.type == mav2.MAV_TYPE_GCS:
+            return  # another companion or a GCS seen through the autopilot's router
+        if self.ap_sysid is not None and msg.get_srcSystem() != self.ap_sysid:
+            return
+        kind = {mav2.MAV_AUTOPILOT_ARDUPILOTMEGA: "ardupilot", mav2.MAV_AUTOPILOT_PX4: "px4"}.get(
+            msg.autopilot, "other"
+        )
+        if self.ap_kind != kind or self.ap_heard_host_us is None:
+            self._learn_autopilot(msg.get_srcSystem(), msg.get_srcComponent(), host_us, kind)
+        self.ap_heard_host_us = host_us
+
+    def _learn_autopilot(self, sysid: int, compid: int, host_us: int, kind: str) -> None:
+        first = self.ap_heard_host_us is None
+        if self.ap_sysid is None:
+            self.ap_sysid = sysid
+        self.enc.sysid = self.ap_sysid
+        self.ap_compid = compid
+        if kind != "other" or self.ap_kind is None:
+            self.ap_kind = kind
+        self.ap_heard_host_us = host_us
+        self.log.info("autopilot", sysid=self.ap_sysid, compid=compid, kind=self.ap_kind)
+        if first:
+            self.emit("all", self.enc.heartbeat())
+            self._request_streams(host_us, force=True)
+            self._request_origin(host_us)
+
+    def on_direct_sample(self, sample: object, host_us: int | None = None) -> None:
+        """A sample from a direct serial driver, stamped on the host monotonic clock (t_us)."""
+        t_host = int(getattr(sample, "t_us", -1))
+        t_ap = self.mapper.to_autopilot_us(t_host)
+        if t_ap is None:
+            self.reject("direct_sample_before_time_sync")
+            return
+        if isinstance(sample, ImuSample):
+            self.seen_host_us["DIRECT_IMU"] = t_host if host_us is None else host_us
+            self._on_imu(dataclasses.replace(sample, t_us=t_ap), t_host if host_us is None else host_us)
+        elif isinstance(sample, AttitudeSample):
+            self._on_attitude(dataclasses.replace(sample, t_us=t_ap))
+        elif isinstance(sample, GnssGeodetic):
+            self._on_gnss(dataclasses.replace(sample, t_us=t_ap), t_host if host_us is None else host_us)
+        else:
+            self.reject("direct_sample_unknown_type", type=type(sample).__name__)
+
+    # -------------------------------------------------------------------- IMU
+    def _on_mav_imu(self, msg: Any, host_us: int) -> None:
+        kind = msg.get_type()
+        if self.imu_kind is None or (
+            self.cfg["inputs.imu_message"] == "auto" and IMU_TYPES.index(kind) < IMU_TYPES.index(self.imu_kind)
+            and self.imu_count < 50
+        ):
+            if self.imu_kind != kind:
+                self.log.info("imu_source", message=kind)
+            self.imu_kind = kind
+        if kind != self.imu_kind:
+            self.counters["imu_other_message"] += 1
+            return
+        t_raw = imu_time_us(msg)
+        t_us = self.unix.to_boot_us(t_raw)
+        if t_us is None:
+            self.reject("imu_unix_time_unmapped")
+            return
+        sample = decode_imu(msg, t_us)
+        self.mapper.observe(host_us, t_us)
+        self._on_imu(sample, host_us)
+
+    def _on_imu(self, s: ImuSample, host_us: int) -> None:
+        last = self.last_imu_us
+        if last is not None and s.t_us <= last:
+            if s.t_us < last - 5_000_000:
+                self._autopilot_restarted(f"IMU time went back {(last - s.t_us) / 1e6:.1f} s")
+            else:
+                self.reject("imu_duplicate" if s.t_us == last else "imu_time_backwards")
+                return
+        gap_us = 0 if self.last_imu_us is None else s.t_us - self.last_imu_us
+        self.last_imu_us = s.t_us
+        self.last_imu_host_us = host_us
+        self.imu_count += 1
+        if not self.imu_alive:
+            self.imu_alive = True
+            if self.imu_count > 1:
+                self.text("notice", "Nav: IMU stream back, estimates resume")
+        for tr in self.detector.on_time(s.t_us):
+            self._transition(tr)
+        self._origin_fallback(s.t_us)
+        f = self.filter
+        if f is None or not f.initialized:
+            self._try_initialize()
+            return
+        if gap_us > int(self.cfg["inputs.max_imu_gap_s"] * 1e6):
+            self._drop_filter(f"IMU gap of {gap_us / 1e6:.1f} s")
+            self._try_initialize()
+            return
+        try:
+            f.predict(s)
+        except FilterFault as exc:
+            self._filter_fault(exc)
+            return
+        if self._switch_back_due_us is not None and s.t_us >= self._switch_back_due_us:
+            self._switch_back_due_us = None
+            if self.health is Health.NORMAL and self.ekf_switching:
+                self._ekf_source(int(self.cfg["ekf_source.normal_set"]), "GNSS trusted again")
+        self._maybe_emit(s.t_us, host_us)
+
+    # -------------------------------------------------------------------- attitude
+    def _on_mav_attitude(self, msg: Any) -> None:
+        kind = msg.get_type()
+        if self.att_kind is None or (
+            self.cfg["inputs.attitude_message"] == "auto" and ATT_TYPES.index(kind) < ATT_TYPES.index(self.att_kind)
+        ):
+            self.att_kind = kind
+        if kind != self.att_kind:
+            return
+        self._on_attitude(decode_attitude(msg))
+
+    def _on_attitude(self, att: AttitudeSample) -> None:
+        if self.last_att is not None and att.t_us <= self.last_att.t_us:
+            self.reject("attitude_duplicate" if att.t_us == self.last_att.t_us else "attitude_time_backwards")
+            return
+        self.last_att = att
+        f = self.filter
+        if f is None or not f.initialized or not self.cfg["filter.fuse_attitude"]:
+            return
+        try:
+            rep = f.update_attitude(att, gate_nis=self.gate(3))
+        except FilterFault as exc:
+            self._filter_fault(exc)
+            return
+        if not rep.fused and rep.reason == "gate":
+            self.counters["attitude_gated"] += 1
+
+    # -------------------------------------------------------------------- GNSS
+    def _on_mav_gps(self, msg: Any, host_us: int) -> None:
+        inst = GPS_TYPES[msg.get_type()]
+        if inst != int(self.cfg["inputs.gps_instance"]):
+            return
+        t_raw = int(msg.time_usec)
+        last = self.last_gps_time.get(inst)
+        if last is not None and t_raw <= last:
+            if t_raw == last:
+                self.counters["gps_repeat"] += 1  # the autopilot repeats each fix at the stream rate
+                return
+            if t_raw > last - 5_000_000:
+                self.reject("gps_time_backwards")
+                return
+        self.last_gps_time[inst] = t_raw
+        t_us = self.unix.to_boot_us(t_raw)
+        if t_us is None:
+            self.reject("gps_unix_time_unmapped")
+            return
+        self._on_gnss(decode_gps(msg, t_us), host_us)
+
+    def _on_gnss(self, g: GnssGeodetic, host_us: int) -> None:
+        self.last_geodetic = g
+        self.last_fix_host_us = host_us
+        zero = g.fix_type >= FixType.FIX_2D and is_zero_fix(g.lat_deg, g.lon_deg, g.alt_m)
+        extra = ["fix of zeros"] if zero else []
+        if self.origin is None:
+            probe = GnssFix(g.t_us, np.zeros(3), None, g.fix_type, g.hdop, g.vdop, g.h_acc_m, g.v_acc_m,
+                            g.vel_acc_mps, g.num_sats)
+            if not quality_failures(probe, self.detector.cfg) and not extra and self.first_good_geo is None:
+                self.first_good_geo = g
+                self.log.info("first_good_fix", lat=g.lat_deg, lon=g.lon_deg, alt_m=g.alt_m)
+            return
+        fix = fix_from_geodetic(self.origin, g, self.convention)  # type: ignore[arg-type]
+        failures = quality_failures(fix, self.detector.cfg) + extra
+        d = self.detector.on_fix(fix, failures)
+        for tr in d.transitions:
+            self._transition(tr)
+        if failures:
+            return
+        self.last_good_fix = fix
+        f = self.filter
+        if f is None or not f.initialized:
+            self._try_initialize()
+            return
+        if not d.fuse:
+            return
+        ffix = self._fix_for_filter(fix, f)
+        try:
+            reports = f.update_gnss(ffix, gate_nis=self.gate(3))
+        except FilterFault as exc:
+            self._filter_fault(exc)
+            return
+        passed, detail = self._gate_outcome(reports)
+        d2 = self.detector.gate_result(fix.t_us, passed, detail)
+        for tr in d2.transitions:
+            self._transition(tr)
+        if d2.jump:
+            self._reset_filter(fix, "GNSS disagreed with the inertial solution")
+
+    def _fix_for_filter(self, fix: GnssFix, f: NavFilter) -> GnssFix:
+        """Antenna -> IMU reference point (lever arm), velocity as configured (see module docstring)."""
+        st = f.state()
+        lever = np.array([self.cfg["frames.lever_arm_x_m"], self.cfg["frames.lever_arm_y_m"],
+                          self.cfg["frames.lever_arm_z_m"]], dtype=float)
+        rot = rot_ned_from_body(st.q_ned_from_body_wxyz)
+        pos = fix.pos_ned_m
+        vel = fix.vel_ned_mps
+        if np.any(lever != 0.0):
+            if pos is not None:
+                pos = pos - rot @ lever
+            if vel is not None:
+                vel = vel - rot @ np.cross(st.gyro_body_radps, lever)
+        if vel is not None:
+            if self.cfg["filter.gps_velocity"] == "none":
+                vel = None
+            elif not math.isfinite(float(vel[2])):
+                vel = np.array([vel[0], vel[1], st.vel_ned_mps[2]])  # no vertical information
+        return dataclasses.replace(fix, pos_ned_m=pos, vel_ned_mps=vel)
+
+    def _gate_outcome(self, reports: list[FusionReport]) -> tuple[bool, str]:
+        ok = True
+        worst = ""
+        for r in reports:
+            if r.dim == 0:
+                continue
+            if r.source == "gnss_pos":
+                self.last_nis = r.nis
+            if not (math.isfinite(r.nis) and r.nis <= self.gate(r.dim)):
+                ok = False
+                worst = f"{r.source} NIS {r.nis:.1f} > {self.gate(r.dim):.1f}"
+        return ok, worst
+
+    # -------------------------------------------------------------------- origin
+    def _on_origin(self, origin: Origin) -> None:
+        if self.origin is not None:
+            d = abs(origin.lat_rad - self.origin.lat_rad) + abs(origin.lon_rad - self.origin.lon_rad)
+            if d < 1e-9 and abs(origin.alt_m - self.origin.alt_m) < 0.01:
+                if self.origin_source == "set":
+                    self.origin_source = "autopilot"
+                    self.log.info("origin_confirmed")
+                return
+            self.log.warning("origin_changed", lat=math.degrees(origin.lat_rad), lon=math.degrees(origin.lon_rad))
+            self.text("warning", "Nav: EKF origin changed, re-basing")
+            self.origin = None
+            self._drop_filter("EKF origin changed")
+        self._use_origin(origin, "autopilot")
+
+    def _use_origin(self, origin: Origin, source: str) -> None:
+        conv = self.cfg["frames.convention"]
+        self.convention = conv if conv != "auto" else ("ardupilot" if self.ap_kind == "ardupilot" else "wgs84")
+        self.origin = origin
+        self.origin_source = source
+        self.fcfg = self.fcfg.replace(origin_lat_rad=origin.lat_rad)
+        self.log.info("origin", source=source, lat=math.degrees(origin.lat_rad), lon=math.degrees(origin.lon_rad),
+                      alt_m=origin.alt_m, convention=self.convention)
+
+    def _origin_fallback(self, t_us: int) -> None:
+        g = self.first_good_geo
+        if self.origin is not None or g is None or not self.cfg["frames.set_origin"]:
+            return
+        if t_us - g.t_us < int(self.cfg["frames.origin_wait_s"] * 1e6):
+            return
+        origin = Origin.from_deg(g.lat_deg, g.lon_deg, g.alt_m)
+        self._use_origin(origin, "set")
+        if self.ap_sysid is not None:
+            self.emit("autopilot", self.enc.set_gps_global_origin(self.ap_sysid, origin, t_us))
+        self.text("notice", "Nav: no EKF origin from the autopilot, set it from the first fix")
+
+    def _request_origin(self, host_us: int) -> None:
+        if self.origin is not None or self.ap_sysid is None:
+            return
+        self._origin_req_host_us = host_us
+        self.emit("autopilot", self.enc.request_message(self.ap_sysid, self.ap_compid, MSG_ID["GPS_GLOBAL_ORIGIN"]))
+
+    # -------------------------------------------------------------------- filter life cycle
+    def _try_initialize(self) -> None:
+        fix, att, t = self.last_good_fix, self.last_att, self.last_imu_us
+        if fix is None or att is None or t is None or self.origin is None or fix.pos_ned_m is None:
+            return
+        if self.health is not Health.NORMAL and self.health is not Health.RECOVERING:
+            return
+        if abs(att.t_us - t) > 1_000_000 or abs(fix.t_us - t) > 1_000_000:
+            return  # attitude or fix too old to start from
+        f = NavFilter(self.fcfg)
+        rot = rot_ned_from_body(att.q_ned_from_body_wxyz)
+        lever = np.array([self.cfg["frames.lever_arm_x_m"], self.cfg["frames.lever_arm_y_m"],
+                          self.cfg["frames.lever_arm_z_m"]], dtype=float)
+        pos = fix.pos_ned_m - rot @ lever
+        vel = np.zeros(3) if fix.vel_ned_mps is None else np.nan_to_num(fix.vel_ned_mps, nan=0.0)
+        try:
+            f.initialize(t, pos, vel, att.q_ned_from_body_wxyz)
+        except ValueError as exc:
+            self.reject("filter_initialize_failed", detail=str(exc))
+            return
+        had_filter = self.last_state is not None
+        self.filter = f
+        self._next_emit_us = t
+        if had_filter:
+            self.reset_counter += 1
+            self._last_emit_pos = None
+        self.log.info("filter_initialized", t_us=t, pos_ned_m=[round(float(v), 2) for v in pos],
+                      reset_counter=self.reset_counter)
+        self.text("info", "Nav: estimator initialised" if not had_filter else "Nav: estimator re-initialised")
+        if self.notifier is not None:
+            self.notifier.status("estimating")
+
+    def _drop_filter(self, why: str) -> None:
+        if self.filter is not None:
+            self.log.warning("filter_dropped", reason=why)
+        self.filter = None
+        self._next_emit_us = None
+
+    def _reset_filter(self, fix: GnssFix | None, why: str) -> None:
+        """Re-initialise the running filter (keeping its biases) and increment reset_counter."""
+        f = self.filter
+        if f is None:
+            return
+        st = f.state()
+        if fix is not None and fix.pos_ned_m is not None:
+            ffix = self._fix_for_filter(fix, f)
+            assert ffix.pos_ned_m is not None
+            pos = ffix.pos_ned_m
+            vel = st.vel_ned_mps if ffix.vel_ned_mps is None else ffix.vel_ned_mps
+        else:
+            pos, vel = st.pos_ned_m, st.vel_ned_mps
+        q = st.q_ned_from_body_wxyz if self.last_att is None else self.last_att.q_ned_from_body_wxyz
+        try:
+            f.reset(f.t_us, pos, vel, q, keep_biases=True)
+        except ValueError as exc:
+            self._drop_filter(f"reset failed: {exc}")
+            return
+        if self.health is Health.OUTAGE:
+            f.force_outage(True)
+        self.reset_counter += 1
+        self._last_emit_pos = None
+        self.log.warning("filter_reset", reason=why, reset_counter=self.reset_counter)
+        self.text("warning", f"Nav: estimate reset ({why})")
+
+    def _filter_fault(self, exc: Exception) -> None:
+        """FilterFault: reset from the latest good fix (NORMAL) or the last finite state (outage)."""
+        self.counters["filter_fault"] += 1
+        self.log.error("filter_fault", error=str(exc))
+        fix = self.last_good_fix if self.health is Health.NORMAL else None
+        self._reset_filter(fix, "filter fault")
+
+    def _autopilot_restarted(self, why: str) -> None:
+        self.log.warning("autopilot_restarted", reason=why)
+        self.text("warning", f"Nav: autopilot restarted ({why}), starting over")
+        self._drop_filter(why)
+        self.last_imu_us = None
+        self.last_att = None
+        self.last_gps_time.clear()
+        self.last_good_fix = None
+        self.first_good_geo = None
+        self.origin = None
+        self.detector.restart()
+        self.mapper.reset()
+        self._ekf_want = self._ekf_acked = None
+        self._ekf_pending = None
+        self.seen_host_us.clear()
+        self._requested_host_us.clear()
+
+    # -------------------------------------------------------------------- health transitions
+    def _transition(self, tr: Transition) -> None:
+        self.log.info("gnss_health", old=tr.old.value, new=tr.new.value, reason=tr.reason, t_us=tr.t_us)
+        f = self.filter
+        if tr.old is tr.new:
+            self.text("notice", f"Nav: {tr.reason}")
+            return
+        if tr.new is Health.OUTAGE:
+            if f is not None:
+                f.force_outage(True)
+            self._switch_back_due_us = None
+            self.text("warning", f"Nav: GNSS outage: {tr.reason}")
+            if self.ekf_switching:
+                self._ekf_source(int(self.cfg["ekf_source.outage_set"]), "GNSS outage")
+        elif tr.new is Health.RECOVERING:
+            if f is not None:
+                f.force_outage(False)  # fuse the returned GNSS through the gate (converge before switching)
+            self.text("notice", f"Nav: GNSS back, checking it ({tr.reason})")
+        elif tr.new is Health.NORMAL:
+            if f is not None:
+                f.force_outage(False)
+            if tr.old is Health.WAITING:
+                self.text("info", "Nav: GNSS ok (first good fix)")
+            else:
+                self.text("notice", f"Nav: GNSS trusted again ({tr.reason})")
+                self._switch_back_due_us = tr.t_us + int(self.cfg["ekf_source.guard_s"] * 1e6)
+
+    # -------------------------------------------------------------------- EKF source set
+    def _ekf_source(self, wanted: int, why: str) -> None:
+        if self.ap_sysid is None:
+            return
+        if self._ekf_want == wanted and (self._ekf_pending is not None or self._ekf_acked == wanted):
+            return
+        self._ekf_want = wanted
+        self._ekf_pending = {"set": wanted, "attempts": 0, "sent_us": 0, "why": why}
+        self._send_ekf_source(time.monotonic_ns() // 1000)
+
+    def _send_ekf_source(self, host_us: int) -> None:
+        p = self._ekf_pending
+        if p is None or self.ap_sysid is None:
+            return
+        msg = self.enc.command_long(self.ap_sysid, self.ap_compid, mav2.MAV_CMD_SET_EKF_SOURCE_SET,
+                                    min(p["attempts"], 255), float(p["set"]))
+        p["sent_us"] = host_us
+        p["attempts"] += 1
+        self.log.info("ekf_source_set", set=p["set"], attempt=p["attempts"], reason=p["why"])
+        self.emit("autopilot", msg)
+
+    def _on_command_ack(self, msg: Any) -> None:
+        ts, tc = int(getattr(msg, "target_system", 0)), int(getattr(msg, "target_component", 0))
+        if (ts, tc) != (0, 0) and (ts != self.enc.sysid or tc != self.enc.compid):
+            return  # someone else's command
+        if msg.command != mav2.MAV_CMD_SET_EKF_SOURCE_SET or self._ekf_pending is None:
+            return
+        p = self._ekf_pending
+        if msg.result == mav2.MAV_RESULT_ACCEPTED:
+            self._ekf_acked = p["set"]
+            self._ekf_pending = None
+            self.log.info("ekf_source_set_ack", set=p["set"])
+            self.text("notice", f"Nav: EKF source set {p['set']} ({p['why']})")
+        elif msg.result != mav2.MAV_RESULT_IN_PROGRESS:
+            self.log.warning("ekf_source_set_refused", set=p["set"], result=int(msg.result))
+            p["sent_us"] = 0 if p["attempts"] <= int(self.cfg["ekf_source.retries"]) else p["sent_us"]
+            if p["attempts"] > int(self.cfg["ekf_source.retries"]):
+                self._ekf_give_up(p, f"refused ({int(msg.result)})")
+
+    def _ekf_give_up(self, p: dict[str, Any], why: str) -> None:
+        self._ekf_pending = None
+        self.counters["ekf_source_failed"] += 1
+        self.text("error", f"Nav: EKF source set {p['set']} not acknowledged: {why}")
+
+    def _ekf_retry(self, host_us: int) -> None:
+        p = self._ekf_pending
+        if p is None:
+            return
+        if host_us - p["sent_us"] < int(self.cfg["ekf_source.ack_timeout_s"] * 1e6):
+            return
+        if p["attempts"] > int(self.cfg["ekf_source.retries"]):
+            self._ekf_give_up(p, f"no COMMAND_ACK after {p['attempts']} attempts")
+            return
+        self._send_ekf_source(host_us)
+
+    # -------------------------------------------------------------------- outputs
+    def _maybe_emit(self, t_us: int, host_us: int) -> None:
+        if self._next_emit_us is None or t_us < self._next_emit_us or not self.imu_alive:
+            return
+        period_us = int(1e6 / float(self.cfg["output.rate_hz"]))
+        self._next_emit_us += period_us
+        if self._next_emit_us <= t_us:
+            self._next_emit_us = t_us + period_us
+        f = self.filter
+        assert f is not None
+        st = f.state()
+        if not state_is_finite(st):
+            self.reject("nonfinite_estimate")
+            self._filter_fault(FilterFault("state", "non-finite state"))
+            return
+        if self._last_emit_pos is not None and float(np.linalg.norm(st.pos_ned_m - self._last_emit_pos)) > float(
+            self.cfg["output.jump_reset_m"]
+        ):
+            self.reset_counter += 1
+            self.log.warning("position_jump", reset_counter=self.reset_counter)
+        self._last_emit_pos = st.pos_ned_m.copy()
+        self.last_state = st
+        out = Outputs(
+            vision_position=bool(self.cfg["output.vision_position"]),
+            vision_speed=bool(self.cfg["output.vision_speed"]),
+            odometry=bool(self.cfg["output.odometry"]),
+            autopilot="px4" if self.ap_kind == "px4" else "ardupilot",
+            att_sigma_floor_rad=float(self.cfg["output.attitude_sigma_floor_rad"]),
+        )
+        quality = 100 if self.health is Health.NORMAL else 50
+        for m in self.enc.estimate(st, self.reset_counter, out, quality):
+            self.emit("autopilot", m)
+        self.estimates_sent += 1
+        if self.notifier is not None and host_us - self._last_watchdog_us > 500_000:
+            self._last_watchdog_us = host_us
+            self.notifier.watchdog()
+
+    # -------------------------------------------------------------------- periodic (host time)
+    def tick(self, host_us: int) -> None:
+        if host_us >= self._next_hb_us and self.ap_sysid is not None:
+            self._next_hb_us = host_us + int(1e6 / float(self.cfg["mavlink.heartbeat_hz"]))
+            self.emit("all", self.enc.heartbeat())
+        if self.imu_alive and self.last_imu_host_us is not None and (
+            host_us - self.last_imu_host_us > int(self.cfg["inputs.imu_timeout_s"] * 1e6)
+        ):
+            self.imu_alive = False
+            self.text("warning", "Nav: IMU stream stopped, estimates stopped")
+            self._request_streams(host_us, force=True)
+        self._ekf_retry(host_us)
+        if self.ap_sysid is not None:
+            self._request_streams(host_us)
+            if self.origin is None and (self._origin_req_host_us is None or host_us - self._origin_req_host_us > 2e6):
+                self._request_origin(host_us)
+        hz = float(self.cfg["mavlink.diagnostics_hz"])
+        if hz > 0 and host_us >= self._next_diag_us:
+            self._next_diag_us = host_us + int(1e6 / hz)
+            self._diagnostics()
+        if (self.direct_imu or self.direct_gps) and host_us >= self._next_timesync_us and self.ap_sysid is not None:
+            self._next_timesync_us = host_us + 1_000_000
+            ts1 = host_us * 1000
+            self._timesync_sent.append(ts1)
+            self.emit("autopilot", self.enc.timesync(0, ts1))
+        if host_us >= self._next_stats_us:
+            if self._next_stats_us:
+                self.log.info("stats", estimates=self.estimates_sent, health=self.health.value,
+                              reset_counter=self.reset_counter, **dict(self.counters))
+            self._next_stats_us = host_us + 10_000_000
+
+    def _diagnostics(self) -> None:
+        st = self.last_state
+        t_ms = (st.t_us if st is not None else (self.last_imu_us or 0)) // 1000
+        sigma = math.sqrt(max(0.0, float(np.trace(st.pos_cov_ned_m2)))) if st is not None else math.nan
+        for name, value in (("MODE", MODE_VALUE[self.health]), ("POS_SIGMA", sigma), ("NIS", self.last_nis),
+                            ("RESETS", float(self.reset_counter))):
+            self.emit("all", self.enc.named_value_float(t_ms, name, value))
+
+    def _request_streams(self, host_us: int, force: bool = False) -> None:
+        if not self.cfg["inputs.request_streams"] or self.ap_sysid is None:
+            return
+        wanted: list[tuple[str, tuple[str, ...], float]] = []
+        if not self.direct_imu:
+            imu = self.cfg["inputs.imu_message"]
+            att = self.cfg["inputs.attitude_message"]
+            wanted.append(("HIGHRES_IMU" if imu == "auto" else imu, IMU_TYPES if imu == "auto" else (imu,),
+                           float(self.cfg["inputs.imu_rate_hz"])))
+            wanted.append(("ATTITUDE_QUATERNION" if att == "auto" else att, ATT_TYPES if att == "auto" else (att,),
+                           float(self.cfg["inputs.attitude_rate_hz"])))
+        if not self.direct_gps:
+            gps = "GPS_RAW_INT" if int(self.cfg["inputs.gps_instance"]) == 1 else "GPS2_RAW"
+            wanted.append((gps, (gps,), float(self.cfg["inputs.gps_rate_hz"])))
+        wanted.append(("SYSTEM_TIME", ("SYSTEM_TIME",), 1.0))
+        timeout_us = int(self.cfg["inputs.stream_timeout_s"] * 1e6)
+        for name, family, rate in wanted:
+            seen = max((self.seen_host_us.get(k, -(1 << 62)) for k in family), default=-(1 << 62))
+            last_req = self._requested_host_us.get(name)
+            stale = host_us - seen > timeout_us
+            if not force and (not stale or (last_req is not None and host_us - last_req < timeout_us)):
+                continue
+            if force and not stale and last_req is not None:
+                continue
+            self._requested_host_us[name] = host_us
+            if last_req is not None:
+                self.counters["stream_rerequest"] += 1
+                self.log.info("stream_request", message=name, rate_hz=rate)
+            self.emit("autopilot", self.enc.set_message_interval(self.ap_sysid, self.ap_compid, MSG_ID[name], rate))
+
+    # -------------------------------------------------------------------- TIMESYNC, params, commands to us
+    def _on_timesync(self, msg: Any, host_us: int, link: str) -> None:
+        if msg.tc1 == 0:  # a request: answer with our clock (host monotonic ns), ts1 echoed
+            self.emit(link, self.enc.timesync(time.monotonic_ns(), int(msg.ts1)))
+        elif int(msg.ts1) in self._timesync_sent:
+            self.mapper.observe_timesync(int(msg.ts1), int(msg.tc1), host_us * 1000)
+
+    def addressed_to_us(self, msg: Any) -> tuple[bool, bool]:
+        """(for us, broadcast) from the message's target fields."""
+        ts = getattr(msg, "target_system", None)
+        tc = getattr(msg, "target_component", None)
+        if ts is None:
+            return False, True
+        mine_sys = ts in (0, self.enc.sysid)
+        if not mine_sys:
+            return False, False
+        if tc is None or tc == 0:
+            return True, True
+        return tc == self.enc.compid, False
+
+    def _on_service_message(self, msg: Any, host_us: int, link: str) -> None:
+        kind = msg.get_type()
+        if kind == "TIMESYNC":
+            self._on_timesync(msg, host_us, link)
+            return
+        if kind not in ("PARAM_REQUEST_LIST", "PARAM_REQUEST_READ", "PARAM_SET", "COMMAND_LONG"):
+            return
+        mine, _bcast = self.addressed_to_us(msg)
+        if not mine:
+            return
+        if kind == "PARAM_REQUEST_LIST":
+            for one in self.params.all():
+                self.emit(link, self.enc.param_value(one.param_id, one.value, one.param_type, one.count, one.index))
+        elif kind == "PARAM_REQUEST_READ":
+            pv: ParamValue | None = self.params.read(msg.param_id, int(msg.param_index))
+            if pv is None:
+                self.reject("param_unknown", param=msg.param_id)
+                return
+            self.emit(link, self.enc.param_value(pv.param_id, pv.value, pv.param_type, pv.count, pv.index))
+        elif kind == "PARAM_SET":
+            pv, why = self.params.set(msg.param_id, float(msg.param_value))
+            if pv is None:
+                self.text("warning", f"Nav: {why}")
+                return
+            if why:
+                self.text("warning", f"Nav: {why}"[:200])
+            else:
+                self.text("info", f"Nav: {pv.param_id} set to {pv.value:g}")
+            self.emit("all", self.enc.param_value(pv.param_id, pv.value, pv.param_type, pv.count, pv.index))
+        elif kind == "COMMAND_LONG" and msg.target_component == self.enc.compid:
+            # commands addressed to the companion itself: acknowledge what we support
+            result = mav2.MAV_RESULT_UNSUPPORTED
+            if msg.command == mav2.MAV_CMD_REQUEST_MESSAGE and int(msg.param1) == mav2.MAVLINK_MSG_ID_HEARTBEAT:
+                self.emit(link, self.enc.heartbeat())
+                result = mav2.MAV_RESULT_ACCEPTED
+            self.emit(link, self.enc.command_ack(msg.command, result, msg.get_srcSystem(), msg.get_srcComponent()))
+
+
+# ======================================================================== asyncio service
+class DropOldestQueue:
+    """A bounded queue: when full the oldest item is dropped and counted."""
+
+    def __init__(self, maxsize: int) -> None:
+        self._q: deque[Any] = deque()
+        self.maxsize = maxsize
+        self.dropped = 0
+        self._event = asyncio.Event()
+
+    def put(self, item: Any) -> None:
+        if len(self._q) >= self.maxsize:
+            self._q.popleft()
+            self.dropped += 1
+        self._q.append(item)
+        self._event.set()
+
+    async def get_batch(self) -> list[Any]:
+        while not self._q:
+            self._event.clear()
+            await self._event.wait()
+        items = list(self._q)
+        self._q.clear()
+        return items
+
+    def __len__(self) -> int:
+        return len(self._q)
+
+
+class _Stop(Exception):
+    pass
+
+
+class Service:
+    """The asyncio service: links, routing, recorder, core, signals (see the module docstring)."""
+
+    def __init__(self, cfg: Config, log: Any, *, notifier: Any = None, recorder: Any = None) -> None:
+        from companion.links import Link
+
+        self.cfg = cfg
+        self.log = log
+        self.notifier = notifier
+        self.recorder = recorder
+        self.stop_event = asyncio.Event()
+        self.queue = DropOldestQueue(int(cfg["link.queue_size"]))
+        self.core = Core(cfg, log, self._emit, notifier)
+        self.links: dict[str, Link] = {}
+        self._parsers: dict[str, Any] = {}
+        for name in ("autopilot", "gcs"):
+            url = str(cfg[f"link.{name}"]).strip()
+            if not url:
+                continue
+            self.links[name] = Link(
+                url, self._make_rx(name), name=name, log=log,
+                reconnect_min_s=float(cfg["link.reconnect_min_s"]), reconnect_max_s=float(cfg["link.reconnect_max_s"]),
+            )
+            p = mav2.MAVLink(None, srcSystem=0, srcComponent=0)
+            p.robust_parsing = True
+            self._parsers[name] = p
+        self.sources: list[Any] = []
+        self.rx_messages = 0
+        self.parse_errors = 0
+
+    # -- rx path ---------------------------------------------------------------------------
+    def _make_rx(self, name: str) -> Callable[[bytes, int], None]:
+        def rx(data: bytes, host_us: int) -> None:
+            parser = self._parsers[name]
+            try:
+                msgs = parser.parse_buffer(data) or []
+            except Exception as exc:
+                self.parse_errors += 1
+                self.core.reject("parse_error", link=name, detail=str(exc)[:80])
+                return
+            rec = self.recorder
+            for m in msgs:
+                if m.get_type() == "BAD_DATA":
+                    self.core.reject("bad_data", link=name)
+                    continue
+                self.rx_messages += 1
+                if rec is not None:
+                    rec.write(m.get_msgbuf())
+                self._route(name, m)
+                self.queue.put((name, m, host_us))
+
+        return rx
+
+    def _route(self, origin: str, m: Any) -> None:
+        """Forward raw between GCS and autopilot (never back to its origin); not what is only for us."""
+        other = "gcs" if origin == "autopilot" else "autopilot"
+        target = self.links.get(other)
+        if target is None:
+            return
+        if origin == "gcs":
+            mine, bcast = self.core.addressed_to_us(m)
+            if mine and not bcast:
+                return
+        target.send(m.get_msgbuf())
+
+    def _emit(self, dest: str, msg: Any) -> None:
+        buf = self.core.enc.pack(msg)
+        if self.recorder is not None:
+            self.recorder.write(buf)
+        if dest == "all":
+            for link in self.links.values():
+                link.send(buf)
+        else:
+            one = self.links.get(dest)
+            if one is not None:
+                one.send(buf)
+
+    # -- tasks -----------------------------------------------------------------------------
+    async def _process(self) -> None:
+        core = self.core
+        while True:
+            batch = await self.queue.get_batch()
+            for name, m, host_us in batch:
+                try:
+                    core.on_message(m, host_us, name)
+                except Exception as exc:
+                    core.counters["handler_error"] += 1
+                    self.log.exception("handler_error", message=m.get_type(), error=str(exc))
+
+    async def _ticker(self) -> None:
+        while True:
+            self.core.tick(time.monotonic_ns() // 1000)
+            await asyncio.sleep(0.05)
+
+    async def _flusher(self) -> None:
+        while True:
+            await asyncio.sleep(0.5)
+            if self.recorder is not None:
+                self.recorder.flush()
+
+    async def _waiter(self) -> None:
+        await self.stop_event.wait()
+        raise _Stop
+
+    async def _source(self, src: Any) -> None:
+        await src.run()
+
+    def _open_sources(self) -> None:
+        specs = [s for s in (self.cfg["inputs.imu"], self.cfg["inputs.gps"]) if s != "mavlink"]
+        if not specs:
+            return
+        import importlib
+
+        try:
+            mod = importlib.import_module("companion.drivers.sources")
+        except ImportError as exc:
+            raise RuntimeError(
+                f"direct sensor sources ({', '.join(specs)}) need companion.drivers.sources, "
+                f"which is not available: {exc}"
+            ) from exc
+
+        def on_sample(sample: object) -> None:
+            try:
+                self.core.on_direct_sample(sample, time.monotonic_ns() // 1000)
+            except Exception as exc:
+                self.core.counters["handler_error"] += 1
+                self.log.exception("direct_sample_error", error=str(exc))
+
+        for spec in dict.fromkeys(specs):
+            self.sources.append(mod.open_source(spec, on_sample=on_sample, log=self.log))
+
+    async def run(self) -> int:
+        """Run until SIGINT/SIGTERM or :meth:`stop`; returns the exit code (0)."""
+        loop = asyncio.get_running_loop()
+        self._open_sources()
+        installed = []
+        for sig in (signal.SIGINT, signal.SIGTERM):
+            try:
+                loop.add_signal_handler(sig, self.stop)
+                installed.append(sig)
+            except (NotImplementedError, RuntimeError, ValueError):
+                pass
+        self.log.info("service_start", autopilot=self.cfg["link.autopilot"], gcs=self.cfg["link.gcs"] or None,
+                      imu=self.cfg["inputs.imu"], gps=self.cfg["inputs.gps"])
+        try:
+            async with asyncio.TaskGroup() as tg:
+                for link in self.links.values():
+                    tg.create_task(link.run(), name=f"link-{link.name}")
+                tg.create_task(self._process(), name="process")
+                tg.create_task(self._ticker(), name="ticker")
+                tg.create_task(self._flusher(), name="recorder-flush")
+                for src in self.sources:
+                    tg.create_task(self._source(src), name="source")
+                tg.create_task(self._waiter(), name="stop")
+                if self.notifier is not None:
+                    self.notifier.ready("waiting for the autopilot")
+        except* _Stop:
+            pass
+        finally:
+            for sig in installed:
+                loop.remove_signal_handler(sig)
+            if self.notifier is not None:
+                self.notifier.stopping()
+            if self.recorder is not None:
+                self.recorder.close()
+            self.log.info("service_stop", estimates=self.core.estimates_sent, rx_messages=self.rx_messages,
+                          dropped=self.queue.dropped, **dict(self.core.counters))
+        return 0
+
+    def stop(self) -> None:
+        self.stop_event.set()
+
+
+def local_port(service: Service, name: str = "autopilot") -> int | None:
+    link = service.links.get(name)
+    return None if link is None else link.local_port
+
+
+async def wait_until(pred: Callable[[], bool], timeout_s: float) -> bool:
+    """Poll ``pred`` on the event loop (tests and tools)."""
+    deadline = time.monotonic() + timeout_s
+    while not pred():
+        if time.monotonic() > deadline:
+            return False
+        await asyncio.sleep(0.005)
+    return True
+
+
+__all__ = ["Core", "DropOldestQueue", "Service", "filter_config_from", "wait_until"]
+

@@ -1,0 +1,96 @@
+"""``companion run``: the navigation service against an autopilot link.
+
+Flags override the config file; with no config file at all the defaults work against an autopilot
+that streams (or is asked for) IMU, attitude and GPS over MAVLink, e.g.
+``companion run --autopilot udpin:127.0.0.1:14550``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import sys
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--config", metavar="FILE", help="TOML configuration (see `companion config --print-default`)")
+    parser.add_argument("--autopilot", metavar="URL",
+                        help="autopilot link: udpin:ADDR:PORT, udpout:ADDR:PORT, tcp:ADDR:PORT, tcpin:ADDR:PORT, "
+                             "DEVICE[:BAUD] (default udpin:0.0.0.0:14550)")
+    parser.add_argument("--gcs", metavar="URL", help="ground-station link (routed both ways)")
+    parser.add_argument("--imu", metavar="SOURCE", help="mavlink (default) or mti:DEV[:BAUD]")
+    parser.add_argument("--gps", metavar="SOURCE", help="mavlink (default), novatel:DEV[:BAUD] or nmea:DEV[:BAUD]")
+    parser.add_argument("--record-dir", metavar="DIR", help="flight-recorder folder (recorder.folder)")
+    parser.add_argument("--no-record", action="store_true", help="do not write a .tlog")
+    parser.add_argument("--set", metavar="KEY=VALUE", action="append", default=[],
+                        help="override one config key, e.g. --set output.rate_hz=50 (repeatable)")
+    parser.add_argument("--log-format", choices=["auto", "console", "json"],
+                        help="log format (default: config, or $COMPANION_LOG_FORMAT)")
+    parser.add_argument("--log-level", choices=["debug", "info", "warning", "error"], help="log level")
+
+
+def run(args: argparse.Namespace) -> int:
+    import asyncio
+
+    from companion.config import ConfigError, build_config
+    from companion.links import LinkError, parse_url
+    from companion.logs import setup_logging
+
+    overrides: dict[str, object] = {
+        "link.autopilot": args.autopilot,
+        "link.gcs": args.gcs,
+        "inputs.imu": args.imu,
+        "inputs.gps": args.gps,
+        "recorder.folder": args.record_dir,
+        "log.format": args.log_format or os.environ.get("COMPANION_LOG_FORMAT") or None,
+        "log.level": args.log_level,
+    }
+    if args.no_record:
+        overrides["recorder.enabled"] = False
+    try:
+        cfg = build_config(args.config, overrides, args.set)
+        for key in ("link.autopilot", "link.gcs"):
+            if cfg[key]:
+                try:
+                    parse_url(cfg[key])
+                except LinkError as exc:
+                    raise ConfigError(f"{key} = {cfg[key]!r}: {exc}") from None
+        for key, kinds in (("inputs.imu", ("mti",)), ("inputs.gps", ("novatel", "nmea"))):
+            v = str(cfg[key])
+            if v != "mavlink" and v.partition(":")[0] not in kinds:
+                forms = ", ".join(k + ":DEV[:BAUD]" for k in kinds)
+                raise ConfigError(f"{key} = {v!r}: expected mavlink or {forms}")
+    except ConfigError as exc:
+        print(f"companion run: config error: {exc}", file=sys.stderr)
+        return 2
+
+    log = setup_logging(cfg["log.level"], cfg["log.format"])
+
+    from companion.notify import Notifier
+    from companion.recorder import Recorder
+    from companion.service import Service
+
+    recorder = None
+    if cfg["recorder.enabled"]:
+        try:
+            recorder = Recorder(cfg["recorder.folder"], int(cfg["recorder.max_file_mb"] * (1 << 20)),
+                                int(cfg["recorder.max_files"]))
+        except OSError as exc:
+            print(f"companion run: cannot write the flight record in {cfg['recorder.folder']}: {exc}", file=sys.stderr)
+            return 2
+        log.info("recorder", path=str(recorder.path))
+    notifier = Notifier()
+
+    async def main() -> int:
+        service = Service(cfg, log, notifier=notifier, recorder=recorder)
+        return await service.run()
+
+    try:
+        return asyncio.run(main())
+    except RuntimeError as exc:
+        print(f"companion run: {exc}", file=sys.stderr)
+        if recorder is not None:
+            recorder.close()
+        return 2
+    finally:
+        notifier.close()
