@@ -1,0 +1,42 @@
+"""`sitl simulate`: writes the truth and sensor streams of a scenario as CSV, NPZ and JSON."""
+
+from __future__ import annotations
+
+import csv
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from sitl.cli import main
+
+
+class TestSimulateCommand:
+    def test_writes_streams_that_match_the_flight(self, tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+        """The command writes every stream with one row per sample and the outage window."""
+        # GIVEN the ArduPilot-rate scenario (50 Hz IMU, 5 Hz GNSS, 120 s)
+        out = tmp_path / "flight"
+        # WHEN simulated with seed 4
+        rc = main(["simulate", "ardupilot-cruise-jam30", "--seed", "4", "--out", str(out)])
+        # THEN files and counts are consistent
+        assert rc == 0
+        assert "ardupilot-cruise-jam30 seed 4" in capsys.readouterr().out
+        meta = json.loads((out / "meta.json").read_text(encoding="utf-8"))
+        assert meta["counts"] == {"truth": 6001, "imu": 6001, "ahrs": 6001, "gnss": 601, "outages": 1}
+        with (out / "imu.csv").open(encoding="utf-8") as fh:
+            rows = list(csv.reader(fh))
+        assert rows[0] == ["t_us", "acc_x_mps2", "acc_y_mps2", "acc_z_mps2", "gyro_x_radps", "gyro_y_radps",
+                           "gyro_z_radps"]
+        assert len(rows) == 6002 and int(rows[2][0]) - int(rows[1][0]) == 20000
+        with (out / "outages.csv").open(encoding="utf-8") as fh:
+            assert list(csv.reader(fh))[1] == ["70000000", "100000000"]
+        npz = np.load(out / "flight.npz")
+        assert npz["imu_acc_body_mps2"].shape == (6001, 3)
+        assert float(npz["imu_acc_body_mps2"][0, 0]) == pytest.approx(float(rows[1][1]))
+        assert np.all(npz["gnss_fix_type"][(npz["gnss_t_us"] >= 70_000_000) & (npz["gnss_t_us"] < 100_000_000)] == 1)
+
+    def test_bad_scenario_is_a_clear_error(self, tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+        """An unknown scenario exits 2 with the list of known ones."""
+        assert main(["simulate", "nope", "--out", str(tmp_path)]) == 2
+        assert "known scenarios" in capsys.readouterr().err
