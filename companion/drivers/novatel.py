@@ -355,8 +355,9 @@ def _decode_ascii(text: str) -> tuple[Header, NovatelRecord | None] | None:
 
 _ASCII_FULL = re.compile(rb"#([\x20-\x29\x2b-\x7e]{1,1022})\*([0-9a-fA-F]{8})\r?\n?")
 _ASCII_PARTIAL = re.compile(rb"#[\x20-\x29\x2b-\x7e]{0,1022}(?:\*[0-9a-fA-F]{0,7})?\Z")
-_RESP_FULL = re.compile(rb"<([\x20-\x7e]{0,200})\r?\n")
-_RESP_PARTIAL = re.compile(rb"<[\x20-\x7e]{0,200}\r?\Z")
+# response text: printable, without the characters that start or end a log (# < * $)
+_RESP_FULL = re.compile(rb"<([\x20-\x22\x25-\x29\x2b-\x3b\x3d-\x7e]{0,200})\r?\n")
+_RESP_PARTIAL = re.compile(rb"<[\x20-\x22\x25-\x29\x2b-\x3b\x3d-\x7e]{0,200}\r?\Z")
 # a command prompt such as [COM1] is consumed silently, it is not garbage
 _STARTS = re.compile(rb"\xaa\x44\x12|[#<]|\[[A-Z0-9_]{1,16}\]")
 

@@ -474,16 +474,19 @@ class XbusParser:
 
     Resynchronisation: on a checksum error or an absurd length the parser drops only the preamble
     byte and rescans from the next byte, so a valid frame that starts inside a corrupt one is found.
+    A frame starts with ``FA FF`` (preamble + master bus id, what an MTi on a serial port sends);
+    ``any_bid=True`` accepts any bus id (Xbus Master systems), at the cost of more false starts.
     ``legacy_mode``/``legacy_settings`` decode legacy MTData (set by the driver after configuring the
     device, or learnt from a Configuration reply); a legacy payload of another length is decoded with
     the first common configuration of that length, or counted in ``bad_payloads``.
     """
 
-    __slots__ = ("_buf", "counters", "legacy_mode", "legacy_settings", "max_payload")
+    __slots__ = ("_buf", "any_bid", "counters", "legacy_mode", "legacy_settings", "max_payload")
 
     def __init__(self, *, legacy_mode: int = LEGACY_DEFAULT_MODE, legacy_settings: int = LEGACY_DEFAULT_SETTINGS,
-                 max_payload: int = MAX_PAYLOAD) -> None:  # fmt: skip
+                 max_payload: int = MAX_PAYLOAD, any_bid: bool = False) -> None:  # fmt: skip
         self._buf = bytearray()
+        self.any_bid = any_bid
         self.legacy_mode = legacy_mode
         self.legacy_settings = legacy_settings
         self.max_payload = max_payload
@@ -514,7 +517,15 @@ class XbusParser:
                 c["garbage_bytes"] += start - pos
                 pos = start
             if n - pos < 5:
+                if n - pos >= 2 and buf[pos + 1] != BID_MASTER and not self.any_bid:
+                    c["garbage_bytes"] += 1
+                    pos += 1
+                    continue
                 break
+            if buf[pos + 1] != BID_MASTER and not self.any_bid:
+                c["garbage_bytes"] += 1
+                pos += 1
+                continue
             ln = buf[pos + 3]
             if ln == EXTENDED:
                 if n - pos < 7:
