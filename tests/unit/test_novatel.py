@@ -186,6 +186,7 @@ class TestAscii:
         p = nv.NovatelParser()
         out = p.feed(b"<OK\r\n[COM1]<ERROR:Invalid Message ID\r\n[COM1]")
         assert out == [nv.Response("OK"), nv.Response("ERROR:Invalid Message ID")]
+        assert isinstance(out[0], nv.Response) and isinstance(out[1], nv.Response)
         assert out[0].ok and not out[1].ok
         assert p.counters["garbage_bytes"] == 0
 
@@ -227,4 +228,5 @@ class TestMapping:
         """The default set-up: UNLOGALL, BESTPOSB/BESTVELB every 0.05 s, PSRDOPB on change."""
         assert nv.commands() == [b"UNLOGALL\r\n", b"LOG BESTPOSB ONTIME 0.05\r\n", b"LOG BESTVELB ONTIME 0.05\r\n",
                                  b"LOG PSRDOPB ONCHANGED\r\n"]  # fmt: skip
-        assert nv.commands(binary=False, dop="1", unlog_first=False, port="COM2")[-1] == b"LOG COM2 PSRDOPA ONTIME 1\r\n"
+        last = nv.commands(binary=False, dop="1", unlog_first=False, port="COM2")[-1]
+        assert last == b"LOG COM2 PSRDOPA ONTIME 1\r\n"

@@ -244,8 +244,8 @@ class TestFrames:
             v = rng.normal(size=3)
             v_enu = _rot(tuple(q), tuple(v))  # sensor FLU vector into ENU
             v_ned_expected = (v_enu[1], v_enu[0], -v_enu[2])
-            v_frd = xbus.to_frd(tuple(v), "enu")  # type: ignore[arg-type]
-            v_ned = _rot(xbus.q_ned_from_frd(tuple(q), "enu"), v_frd)  # type: ignore[arg-type]
+            v_frd = xbus.to_frd(tuple(v), "enu")
+            v_ned = _rot(xbus.q_ned_from_frd(tuple(q), "enu"), v_frd)
             assert v_ned == pytest.approx(v_ned_expected, abs=1e-12)
 
     def test_nwu(self) -> None:
