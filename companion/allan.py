@@ -149,7 +149,9 @@ def overlapping_adev(
     # theta in units of (y * samples); the mean removed first keeps the cumsum small (exactness)
     theta = np.empty(n + 1)
     theta[0] = 0.0
-    np.cumsum(x - x.mean(), out=theta[1:])
+    theta[1:] = x
+    theta[1:] -= x.mean()
+    np.cumsum(theta[1:], out=theta[1:])  # in place: one float64 copy of the channel in all
     n_theta = n + 1
     buf = np.empty(min(_CHUNK, n_theta))
     avar = np.empty(len(ms))
