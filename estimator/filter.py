@@ -79,7 +79,8 @@ class FilterConfig:
     acc_bias_rw: float = 1e-3  # w_ab of eq. (9), m/s^2/sqrt(s)
     awnb_rw: float = 1e-4  # a_w process noise, m/s^2/sqrt(s) (eq. (11) literal: 0); 1/sqrt(s) in AS
     gyro_bias_rw: float = 2e-5  # w_omega_b of eq. (20), rad/s/sqrt(s)
-    quat_jitter: float = 1e-10  # variance added along q (the norm direction only) to keep P PD
+    quat_jitter: float = 1e-13  # variance per step added along q (the norm direction only)
+    quat_norm_var: float = 1e-9  # initial variance along q (the norm direction: no rotation, keeps P PD)
     # --- initial 1-sigma ---
     init_pos_sigma_m: float = 3.0
     init_vel_sigma_mps: float = 0.5
@@ -218,7 +219,7 @@ class NavFilter:
             "init_gyro_bias_sigma_radps", "gnss_pos_h_sigma_m", "gnss_pos_v_sigma_m", "gnss_vel_sigma_mps",
             "gnss_outage_pos_sigma_m", "gnss_outage_vel_sigma_mps", "gnss_min_pos_sigma_m",
             "gnss_min_vel_sigma_mps", "att_sigma_rp_rad", "att_sigma_yaw_rad", "max_dt_s",
-            "max_gnss_latency_s", "quat_jitter",
+            "max_gnss_latency_s", "quat_jitter", "quat_norm_var",
         ]
         for name in positive:
             v = getattr(cfg, name)
@@ -330,7 +331,7 @@ class NavFilter:
         qv = x[M.QUAT]
         # small-angle attitude covariance in quaternion form: dq = 0.5 Ξ(q) dθ, Ξ Ξ^T = I - q q^T
         P[M.QUAT, M.QUAT] = 0.25 * cfg.init_att_sigma_rad**2 * (np.eye(4) - np.outer(qv, qv)) + (
-            cfg.quat_jitter * np.outer(qv, qv)
+            cfg.quat_norm_var * np.outer(qv, qv)
         )
         self._x, self._P = x, P
         self._t_us = int(t_us)
@@ -395,10 +396,11 @@ class NavFilter:
         if not (
             type(acc) is np.ndarray and type(gyro) is np.ndarray and acc.shape == (3,) and gyro.shape == (3,)
         ):
-            acc, gyro = _vec3(acc), _vec3(gyro)  # slow path: lists, other dtypes, bad shapes
-            if acc is None or gyro is None:
+            acc_s, gyro_s = _vec3(acc), _vec3(gyro)  # slow path: lists, other dtypes, bad shapes
+            if acc_s is None or gyro_s is None:
                 self._reject_imu("non-finite or malformed sample")
                 return
+            acc, gyro = acc_s, gyro_s
         elif not math.isfinite(float(acc.sum()) + float(gyro.sum())):
             self._reject_imu("non-finite or malformed sample")
             return

@@ -7,7 +7,8 @@ slice  columns   meaning
 ====== ========= ======================================================================
 POS    0:3       p, position of the IMU in NED, m
 VEL    3:6       v, velocity of the IMU in NED, m/s
-QUAT   6:10      q_ned_from_body, wxyz (additive in the filter, renormalised every step)
+QUAT   6:10      q_ned_from_body, wxyz (additive in the filter; the mean is renormalised every
+                 step, sigma points keep their norm and every use normalises them)
 ACC_B  10:13     a_b, accelerometer random-walk bias, body, m/s^2 (eqs. 8-9)
 ACC_W  13:16     a_w, acceleration white noise bias, body, m/s^2 (eqs. 10-11); dimensionless
                  scale factor in the AS variant
@@ -81,21 +82,22 @@ _fill_dcm_quad()
 
 
 def dcm_batch(q: FloatArray) -> FloatArray:
-    """C_b^n of eq. (14) for rows of q ``(N, 4)``: ``(N, 3, 3)``."""
+    """C_b^n of eq. (14) for rows of q ``(N, 4)`` (normalised: rows need not be unit): ``(N, 3, 3)``."""
     n = q.shape[0]
     qq = (q[:, :, None] * q[:, None, :]).reshape(n, 16)
-    out: FloatArray = (qq @ _DCM_QUAD).reshape(n, 3, 3)
+    out: FloatArray = (qq @ _DCM_QUAD / np.einsum("ij,ij->i", q, q)[:, None]).reshape(n, 3, 3)
     return out
 
 
 def rotate_batch(q: FloatArray, v: FloatArray) -> FloatArray:
-    """Rows ``C(q_i) v_i`` (v ``(N,3)`` or ``(3,)``)."""
+    """Rows ``C(q_i / |q_i|) v_i`` (v ``(N,3)`` or ``(3,)``); q rows need not be unit."""
     n = q.shape[0]
     qq = (q[:, :, None] * q[:, None, :]).reshape(n, 16)
+    n2 = np.einsum("ij,ij->i", q, q)[:, None]
     if v.ndim == 1:
-        out: FloatArray = qq @ (_LEVER_TENSOR @ v)
+        out: FloatArray = qq @ (_LEVER_TENSOR @ v) / n2
         return out
-    out = (qq[:, :, None] * v[:, None, :]).reshape(n, 48) @ _ROT_TRILIN
+    out = (qq[:, :, None] * v[:, None, :]).reshape(n, 48) @ _ROT_TRILIN / n2
     return out
 
 
@@ -193,9 +195,11 @@ def propagate(
     half = 0.5 * np.sqrt(np.einsum("ij,ij->i", theta, theta))
     k = np.sin(half) / np.maximum(half, 1e-300) * 0.5
     q = X[:, QUAT]
-    # q ⊗ [c, u] = c q + Ξ(q) u
+    # q ⊗ [c, u] = c q + Ξ(q) u: linear in q, so the quaternion part of the sigma-point cloud is
+    # propagated exactly (no per-point renormalisation, which would shrink the attitude spread by
+    # ~(γσ)^2/3 per step); |q_i| is preserved, only the mean is renormalised (``state_mean``).
     q_new = np.cos(half)[:, None] * q + (q[:, :, None] * (theta * k[:, None])[:, None, :]).reshape(n, 12) @ _XI_BILIN
-    q_new /= np.sqrt(np.einsum("ij,ij->i", q_new, q_new))[:, None]
+    n2 = np.einsum("ij,ij->i", q, q)[:, None]  # |q_i|^2: the rotation below uses q_i / |q_i|
     if accel_scale:
         a_bar = acc_body_mps2 * (1.0 + X[:, ACC_W]) - X[:, ACC_B]  # AS variant of eq. (10)
     else:
@@ -205,6 +209,7 @@ def propagate(
     a_mid = a_bar + (theta[:, :, None] * a_bar[:, None, :]).reshape(n, 9) @ _CROSS_BILIN
     # C_b^n(q) a_mid, eq. (14) as a trilinear form in (q, q, a)
     acc_ned = ((q[:, :, None] * q[:, None, :]).reshape(n, 16, 1) * a_mid[:, None, :]).reshape(n, 48) @ _ROT_TRILIN
+    acc_ned /= n2
     acc_ned += grav_ned_mps2  # Lau et al. eq. (13)
     if acc_corr_ned_mps2 is not None:
         acc_ned += acc_corr_ned_mps2
