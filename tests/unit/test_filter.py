@@ -261,7 +261,7 @@ class TestModes:
         f.update_gnss(_fix(f.t_us, hdop=4.0, vdop=2.0))  # 4.47: below 5 but above 5 - 1
         assert f.mode is Mode.OUTAGE
         r_back = f.update_gnss(_fix(f.t_us, hdop=3.0, vdop=2.0))  # 3.6 < 4
-        assert f.mode is Mode.NORMAL and r_back[1].innovation_cov[0, 0] < 10.0
+        assert f.state().mode is Mode.NORMAL and r_back[1].innovation_cov[0, 0] < 10.0
 
     def test_default_skips_gnss_in_outage(self) -> None:
         """Product default: in OUTAGE the GNSS is not fused (reason 'outage'), innovations still reported."""
@@ -280,7 +280,7 @@ class TestModes:
             r = f.update_gnss(_fix(f.t_us))
             assert r[1].fused is fused
             f.force_outage(False)
-            assert f.mode is Mode.NORMAL
+            assert f.state().mode is Mode.NORMAL
 
     def test_reported_accuracy_sets_R(self) -> None:
         """Default: h_acc/v_acc/vel_acc become R (floored); with use_reported_accuracy off they are ignored."""
