@@ -10,8 +10,8 @@
   ``GPS_RAW_INT``, ``GPS_GLOBAL_ORIGIN`` -> ``origin``, ``HEARTBEAT`` -> ``autopilot``.
 - PX4 ``.ulg`` through pyulog (topics ``sensor_combined``, ``vehicle_gps_position``/``sensor_gps``,
   ``vehicle_attitude``), and the folder of CSV files that pyulog's ``ulog2csv`` writes (pass the folder
-  or any one of its ``*_sensor_combined_0.csv`` files). The ``.ulg`` path runs the same conversion as the
-  CSV export but has no real ``.ulg`` file to be tested on.
+  or any one of its ``*_sensor_combined_0.csv`` files). Both run the same conversion; the data folder
+  has no .ulg, so the .ulg path is tested on a small ULog that the test writes (ULog format v1).
 - A plain CSV of IMU samples (see :data:`CSV_TIME_COLUMNS` and :data:`CSV_IMU_COLUMNS`).
 
 Times: every ``t_us`` is the source's own sample clock (the autopilot's boot time for ArduPilot and PX4
