@@ -950,6 +950,10 @@ class Service:
 
     # -- rx path ---------------------------------------------------------------------------
     def _make_rx(self, name: str) -> Callable[[bytes, int], None]:
+        from companion.links import parse_url
+
+        datagram = parse_url(str(self.cfg[f"link.{name}"])).kind in ("udpin", "udpout")
+
         def rx(data: bytes, host_us: int) -> None:
             parser = self._parsers[name]
             try:
@@ -957,7 +961,14 @@ class Service:
             except Exception as exc:
                 self.parse_errors += 1
                 self.core.reject("parse_error", link=name, detail=str(exc)[:80])
-                return
+                msgs = []
+            if datagram and parser.buf_len() > 0:
+                # a MAVLink packet never spans datagrams: an incomplete tail is garbage, and keeping it
+                # would swallow the start of the next (good) datagram
+                self.core.reject("truncated_datagram", link=name)
+                parser.buf = bytearray()
+                parser.buf_index = 0
+                parser.expected_length = mav2.HEADER_LEN_V1 + 2
             rec = self.recorder
             for m in msgs:
                 if m.get_type() == "BAD_DATA":

@@ -24,6 +24,7 @@ from estimator.geodesy import Origin, geodetic_from_ned
 G = 9.80665
 ORIGIN = Origin.from_deg(47.397742, 8.545594, 488.0)
 T0_US = 20_000_000  # autopilot boot time at the start of the flight
+SPEED = 4.0  # sensor time per wall time: the service and the peer share one event loop on a busy machine
 
 
 class NullLog:
@@ -97,6 +98,7 @@ class Peer(asyncio.DatagramProtocol):
         self.last_fix_us = -1
         self.sent_origin_sets: list[Any] = []
         self.on_rx: Callable[[Any], None] | None = None
+        self.imu_off = False  # stop only the IMU stream (GPS and attitude continue)
 
     # -- socket ----------------------------------------------------------------------------
     def connection_made(self, transport: Any) -> None:
@@ -105,7 +107,13 @@ class Peer(asyncio.DatagramProtocol):
     def error_received(self, exc: Exception) -> None:
         pass
 
+    def close(self) -> None:
+        if self.transport is not None:
+            self.transport.close()
+
     def send(self, msg: Any) -> None:
+        if self.transport is None or self.transport.is_closing():
+            return
         self.transport.sendto(msg.pack(self.mav))
         self.mav.seq = (self.mav.seq + 1) % 256
 
@@ -196,8 +204,9 @@ class Peer(asyncio.DatagramProtocol):
         if k % 100 == 0:
             self.heartbeat()
             self.send(self.mav.system_time_encode(0, t_us // 1000))
-        self.send(self.imu_msg(t_us))
-        self.imu_times.append(t_us)
+        if not self.imu_off:
+            self.send(self.imu_msg(t_us))
+            self.imu_times.append(t_us)
         if k % 4 == 0:
             q = self.flight.q()
             self.send(self.mav.attitude_quaternion_encode(t_us // 1000, *[float(v) for v in q], 0.0, 0.0, 0.0))

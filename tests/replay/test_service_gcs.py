@@ -1,0 +1,166 @@
+"""Ground-station link over loopback UDP: routing both ways and the parameter protocol, live."""
+
+from __future__ import annotations
+
+import asyncio
+import time
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+import pytest
+from pymavlink.dialects.v20 import ardupilotmega as mav2
+
+from companion.config import SCHEMA
+from tests.replay.test_service_peer import SPEED, T0_US, Peer, fly, open_peer, start_service, wait_port
+
+pytestmark = [pytest.mark.e2e]
+
+N_PARAMS = sum(1 for k in SCHEMA if k.param)
+
+
+@dataclass
+class Gcs(asyncio.DatagramProtocol):
+    """A ground station (255/190) on a real socket."""
+
+    received: list[tuple[float, Any]] = field(default_factory=list)
+
+    def __post_init__(self) -> None:
+        self.mav = mav2.MAVLink(None, srcSystem=255, srcComponent=190)
+        self.rx = mav2.MAVLink(None)
+        self.rx.robust_parsing = True
+        self.transport: Any = None
+
+    def connection_made(self, transport: Any) -> None:
+        self.transport = transport
+
+    def error_received(self, exc: Exception) -> None:
+        pass
+
+    def datagram_received(self, data: bytes, addr: Any) -> None:
+        for m in self.rx.parse_buffer(data) or []:
+            self.received.append((time.monotonic(), m))
+
+    def send(self, msg: Any) -> None:
+        self.transport.sendto(msg.pack(self.mav))
+        self.mav.seq = (self.mav.seq + 1) % 256
+
+    def of_type(self, kind: str, since: float = 0.0) -> list[Any]:
+        return [m for t, m in self.received if m.get_type() == kind and t >= since]
+
+
+@dataclass
+class Run:
+    peer: Peer
+    gcs: Gcs
+    marks: dict[str, float]
+    rate_before_hz: float
+    rate_after_hz: float
+
+
+@pytest.fixture(scope="module")
+def run() -> Run:
+    async def main() -> Run:
+        svc, _log = await start_service(gcs=True)
+        task = asyncio.create_task(svc.run())
+        port = await wait_port(svc)
+        gport = await wait_port(svc, "gcs")
+        peer = await open_peer(port, Peer())
+        gcs = Gcs()
+        await asyncio.get_running_loop().create_datagram_endpoint(lambda: gcs, remote_addr=("127.0.0.1", gport))
+        marks: dict[str, float] = {}
+        t = await fly(peer, 6.0, speed=SPEED)
+        gcs.send(gcs.mav.heartbeat_encode(mav2.MAV_TYPE_GCS, mav2.MAV_AUTOPILOT_INVALID, 0, 0, 0))
+        marks["list"] = time.monotonic()
+        gcs.send(gcs.mav.param_request_list_encode(1, 197))
+        t = await fly(peer, 2.0, speed=SPEED, start_us=t)
+        marks["read"] = time.monotonic()
+        gcs.send(gcs.mav.param_request_read_encode(1, 197, b"NAV_DOP_THRESH", -1))
+        gcs.send(gcs.mav.param_request_read_encode(1, 197, b"", 0))
+        t = await fly(peer, 2.0, speed=SPEED, start_us=t)
+        marks["refuse"] = time.monotonic()
+        gcs.send(gcs.mav.param_set_encode(1, 197, b"NAV_DOP_THRESH", 1000.0, mav2.MAV_PARAM_TYPE_REAL32))
+        t = await fly(peer, 2.0, speed=SPEED, start_us=t)
+        marks["cmd"] = time.monotonic()
+        gcs.send(gcs.mav.command_long_encode(1, 1, mav2.MAV_CMD_REQUEST_MESSAGE, 0, 148, 0, 0, 0, 0, 0, 0))
+        t_set = await fly(peer, 2.0, speed=SPEED, start_us=t)
+        marks["set"] = time.monotonic()
+        gcs.send(gcs.mav.param_set_encode(1, 197, b"NAV_OUT_RATE", 10.0, mav2.MAV_PARAM_TYPE_REAL32))
+        t = await fly(peer, 6.0, speed=SPEED, start_us=t_set)
+        await asyncio.sleep(0.1)
+        svc.stop()
+        await asyncio.wait_for(task, 3.0)
+        peer.close()
+        gcs.transport.close()
+        vpe = np.array([m.usec for m in peer.of_type("VISION_POSITION_ESTIMATE")]) * 1e-6
+        before = vpe[(vpe > (T0_US * 1e-6 + 3)) & (vpe < t_set * 1e-6)]
+        after = vpe[vpe > t_set * 1e-6 + 1.0]
+        return Run(peer, gcs, marks, (len(before) - 1) / np.ptp(before), (len(after) - 1) / np.ptp(after))
+
+    return asyncio.run(main())
+
+
+class TestParameters:
+    """PARAM_REQUEST_LIST / READ / SET against the companion component."""
+
+    def test_list_has_count_and_every_index(self, run: Run) -> None:
+        """PARAM_REQUEST_LIST: one PARAM_VALUE per tunable, param_count = N, indices 0..N-1."""
+        pv = run.gcs.of_type("PARAM_VALUE", run.marks["list"])
+        pv = [m for m in pv if m.get_srcComponent() == 197]
+        assert {m.param_count for m in pv} == {N_PARAMS}
+        assert sorted({m.param_index for m in pv}) == list(range(N_PARAMS))
+        ids = {m.param_id for m in pv}
+        assert {"NAV_DOP_THRESH", "NAV_OUT_RATE", "NAV_LEVER_X", "NAV_GPS_TOUT"} <= ids
+
+    def test_read_by_id_and_index(self, run: Run) -> None:
+        """PARAM_REQUEST_READ by id (index -1) gives the value; by index 0 gives the first parameter."""
+        pv = [m for m in run.gcs.of_type("PARAM_VALUE", run.marks["read"]) if m.get_srcComponent() == 197]
+        dop = [m for m in pv if m.param_id == "NAV_DOP_THRESH"]
+        assert dop and dop[0].param_value == pytest.approx(5.0)
+        assert any(m.param_index == 0 for m in pv)
+
+    def test_out_of_range_set_refused(self, run: Run) -> None:
+        """PARAM_SET out of range: PARAM_VALUE with the old value and a STATUSTEXT saying why."""
+        since = run.marks["refuse"]
+        pv = [m for m in run.gcs.of_type("PARAM_VALUE", since) if m.param_id == "NAV_DOP_THRESH"]
+        assert pv and pv[0].param_value == pytest.approx(5.0)
+        texts = [m.text for m in run.gcs.of_type("STATUSTEXT", since)]
+        assert any("NAV_DOP_THRESH" in t and "1000" in t for t in texts)
+
+    def test_set_takes_effect_live(self, run: Run) -> None:
+        """PARAM_SET NAV_OUT_RATE=10: confirmed by PARAM_VALUE, estimates drop from 30 to 10 Hz."""
+        pv = [m for m in run.gcs.of_type("PARAM_VALUE", run.marks["set"]) if m.param_id == "NAV_OUT_RATE"]
+        assert pv and pv[0].param_value == pytest.approx(10.0)
+        assert run.rate_before_hz == pytest.approx(30.0, abs=1.5)
+        assert run.rate_after_hz == pytest.approx(10.0, abs=1.0)
+        assert any(m.param_id == "NAV_OUT_RATE" for m in run.peer.of_type("PARAM_VALUE"))  # broadcast
+
+
+class TestRouting:
+    """Traffic is routed both ways between GCS and autopilot, never echoed to its origin."""
+
+    def test_autopilot_traffic_reaches_gcs(self, run: Run) -> None:
+        """The autopilot's HIGHRES_IMU and HEARTBEAT reach the GCS unchanged (from 1/1)."""
+        imu = [m for m in run.gcs.of_type("HIGHRES_IMU") if (m.get_srcSystem(), m.get_srcComponent()) == (1, 1)]
+        assert len(imu) > 100
+        assert any(m.get_srcComponent() == 1 for m in run.gcs.of_type("HEARTBEAT"))
+
+    def test_gcs_traffic_reaches_autopilot(self, run: Run) -> None:
+        """The GCS HEARTBEAT and its COMMAND_LONG for the autopilot arrive there; the ACK comes back."""
+        assert any(m.get_srcSystem() == 255 for m in run.peer.of_type("HEARTBEAT"))
+        cmds = [m for m in run.peer.commands if m.get_srcSystem() == 255]
+        assert cmds and cmds[0].command == mav2.MAV_CMD_REQUEST_MESSAGE
+        acks = [m for m in run.gcs.of_type("COMMAND_ACK", run.marks["cmd"]) if m.get_srcComponent() == 1]
+        assert any(m.command == mav2.MAV_CMD_REQUEST_MESSAGE for m in acks)
+
+    def test_no_echo(self, run: Run) -> None:
+        """Nothing comes back to the link it came from; requests addressed to us are not forwarded."""
+        assert not [m for _, m in run.gcs.received if m.get_srcSystem() == 255]
+        assert not [m for _, m in run.peer.received if (m.get_srcSystem(), m.get_srcComponent()) == (1, 1)]
+        assert not run.peer.of_type("PARAM_REQUEST_LIST")
+
+    def test_service_appears_on_gcs(self, run: Run) -> None:
+        """The companion is its own component on the GCS link: HEARTBEAT and STATUSTEXT from 1/197."""
+        hb = [m for m in run.gcs.of_type("HEARTBEAT") if m.get_srcComponent() == 197]
+        assert hb and hb[0].type == mav2.MAV_TYPE_ONBOARD_CONTROLLER
+        assert any(m.get_srcComponent() == 197 for m in run.gcs.of_type("STATUSTEXT"))
