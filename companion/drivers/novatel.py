@@ -27,7 +27,7 @@ import re
 import struct
 import zlib
 from collections.abc import Iterable
-from dataclasses import dataclass, replace
+from dataclasses import dataclass, field, replace
 
 from estimator.types import FixType
 
@@ -149,6 +149,7 @@ class BestPos:
     ext_sol_stat: int
     sig_mask_galbds: int
     sig_mask_gpsglo: int
+    nbytes: int = field(default=0, compare=False)  # the frame on the wire (for its transmission time)
 
     @property
     def fix_type(self) -> FixType:
@@ -165,6 +166,7 @@ class BestVel:
     hor_spd_mps: float
     trk_gnd_deg: float
     vert_spd_mps: float  # positive up
+    nbytes: int = field(default=0, compare=False)
 
     @property
     def vel_ned_mps(self) -> tuple[float, float, float]:
@@ -183,6 +185,7 @@ class PsrDop:
     tdop: float
     cutoff_deg: float
     prns: tuple[int, ...]
+    nbytes: int = field(default=0, compare=False)
 
     @property
     def vdop(self) -> float:
@@ -221,7 +224,7 @@ def encode_header(h: Header, body_len: int) -> bytes:
                         h.receiver_status, 0, h.sw_version)  # fmt: skip
 
 
-def _decode_body(h: Header, body: bytes) -> NovatelRecord | None:
+def _decode_body(h: Header, body: bytes, nbytes: int = 0) -> NovatelRecord | None:
     mid = h.message_id
     if mid == ID_BESTPOS:
         if len(body) != _BESTPOS.size:
@@ -229,12 +232,12 @@ def _decode_body(h: Header, body: bytes) -> NovatelRecord | None:
         f = _BESTPOS.unpack(body)
         stn = f[10].split(b"\0", 1)[0].decode("ascii", "replace")
         return BestPos(h, f[0], f[1], f[2], f[3], f[4], f[5], f[6], f[7], f[8], f[9], stn, f[11], f[12],
-                       f[13], f[14], f[15], f[16], f[18], f[19], f[20])  # fmt: skip
+                       f[13], f[14], f[15], f[16], f[18], f[19], f[20], nbytes)  # fmt: skip
     if mid == ID_BESTVEL:
         if len(body) != _BESTVEL.size:
             return None
         f = _BESTVEL.unpack(body)
-        return BestVel(h, f[0], f[1], f[2], f[3], f[4], f[5], f[6])
+        return BestVel(h, f[0], f[1], f[2], f[3], f[4], f[5], f[6], nbytes)
     if mid == ID_PSRDOP:
         if len(body) < _PSRDOP.size:
             return None
@@ -243,7 +246,7 @@ def _decode_body(h: Header, body: bytes) -> NovatelRecord | None:
         if len(body) != _PSRDOP.size + 4 * nprn:
             return None
         prns = struct.unpack_from(f"<{nprn}I", body, _PSRDOP.size)
-        return PsrDop(h, f[0], f[1], f[2], f[3], f[4], f[5], prns)
+        return PsrDop(h, f[0], f[1], f[2], f[3], f[4], f[5], prns, nbytes)
     return None
 
 
@@ -313,7 +316,7 @@ def _enum(tok: str) -> int:
     return v if v is not None else int(tok)
 
 
-def _decode_ascii(text: str) -> tuple[Header, NovatelRecord | None] | None:
+def _decode_ascii(text: str, nbytes: int = 0) -> tuple[Header, NovatelRecord | None] | None:
     """``text`` is between ``#`` and ``*``. Returns None if the header is unreadable."""
     head_s, sep, body_s = text.partition(";")
     if not sep:
@@ -338,16 +341,16 @@ def _decode_ascii(text: str) -> tuple[Header, NovatelRecord | None] | None:
             return h, BestPos(h, _enum(b[0]), _enum(b[1]), float(b[2]), float(b[3]), float(b[4]), float(b[5]),
                               _enum(b[6]), float(b[7]), float(b[8]), float(b[9]), b[10].strip('"'), float(b[11]),
                               float(b[12]), int(b[13]), int(b[14]), int(b[15]), int(b[16]), int(b[18], 16),
-                              int(b[19], 16), int(b[20], 16))  # fmt: skip
+                              int(b[19], 16), int(b[20], 16), nbytes)  # fmt: skip
         if mid == ID_BESTVEL and len(b) == 8:
             return h, BestVel(h, _enum(b[0]), _enum(b[1]), float(b[2]), float(b[3]), float(b[4]), float(b[5]),
-                              float(b[6]))  # fmt: skip
+                              float(b[6]), nbytes)  # fmt: skip
         if mid == ID_PSRDOP and len(b) >= 7:
             n = int(b[6])
             if len(b) != 7 + n:
                 return h, None
             return h, PsrDop(h, float(b[0]), float(b[1]), float(b[2]), float(b[3]), float(b[4]), float(b[5]),
-                             tuple(int(p) for p in b[7:]))  # fmt: skip
+                             tuple(int(p) for p in b[7:]), nbytes)  # fmt: skip
     except (ValueError, IndexError):
         return h, None
     return h, None
@@ -423,9 +426,9 @@ class NovatelParser:
                 h = decode_header(mv[pos : pos + HEADER_LEN])
                 body = bytes(mv[pos + hlen : end - 4])
                 mv.release()
-                pos = end
+                pos0, pos = pos, end
                 c["frames_ok"] += 1
-                self._emit(out, h, _decode_body(h, body) if not h.is_response else None, body)
+                self._emit(out, h, _decode_body(h, body, end - pos0) if not h.is_response else None, body)
             elif lead == 0x23:  # '#'
                 fm = _ASCII_FULL.match(buf, pos)
                 if fm is None:
@@ -445,9 +448,9 @@ class NovatelParser:
                     c["garbage_bytes"] += 1
                     pos += 1
                     continue
-                pos = fm.end()
+                pos0, pos = pos, fm.end()
                 c["frames_ok"] += 1
-                dec = _decode_ascii(text.decode("ascii"))
+                dec = _decode_ascii(text.decode("ascii"), pos - pos0)
                 if dec is None:
                     c["bad_payloads"] += 1
                     continue

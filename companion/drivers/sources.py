@@ -269,7 +269,7 @@ class MtiSource(SensorSource):
             self.generation = "legacy"
             dev_s = self._pc(m.sample_counter) / self.imu_hz if m.sample_counter is not None else None
             sw = None
-        t_us = self.mapper.map(dev_s, arrival_us, self.tx_latency_s())
+        t_us = self.mapper.map(dev_s, arrival_us, 10.0 * m.nbytes / self.baud)  # transmission time of the frame
         dev_us = round(dev_s * 1e6) if dev_s is not None else -1
         pc = m.packet_counter if isinstance(m, xbus.MtData2) else m.sample_counter
         pc = -1 if pc is None else pc
@@ -429,7 +429,9 @@ class NovatelSource(SensorSource):
                 self.acks.offer(r)
                 continue
             for sol in self.assembler.push(r):
-                t_us = self.mapper.map(sol.pos.header.gps_time_s, arrival_us, self.tx_latency_s())
+                # the epoch is complete at the end of its BESTVEL: both logs' transmission time
+                nbytes = sol.pos.nbytes + (sol.vel.nbytes if sol.vel is not None else 0)
+                t_us = self.mapper.map(sol.pos.header.gps_time_s, arrival_us, 10.0 * nbytes / self.baud)
                 self.source_counters["fixes"] += 1
                 self.emit(_gnss_from_novatel(sol, t_us, arrival_us))
 

@@ -24,7 +24,9 @@ device clock is mapped onto host monotonic time with a **running minimum offset 
 - A device reset, a counter jump or a clock step is detected when the mapped time disagrees with the
   arrival by more than ``resync_s`` (default 0.5 s) in either direction, or device time goes
   backwards: the mapper restarts from the current arrival (counted in ``resyncs``).
-- The mapped time is never later than the arrival (a sample cannot be used before it arrived).
+- The mapped time is never later than the arrival (a sample cannot be used before it arrived), and
+  strictly increases while the device time does (a burst of frames in one read at start-up, before
+  the minimum has settled, would otherwise map several samples onto the same arrival time).
 
 Without any device time (a device that sends none) the arrival time minus latency is used as is.
 Device counters are unwrapped here (``Unwrapper``) so ``device_s`` is monotonic.
@@ -71,13 +73,14 @@ class Unwrapper:
 class DeviceClockMapper:
     """Maps a device clock (seconds) onto host monotonic microseconds (see the module docstring)."""
 
-    __slots__ = ("_last_device_s", "_offset_s", "drift", "resync_s", "resyncs", "samples")
+    __slots__ = ("_last_device_s", "_last_t_us", "_offset_s", "drift", "resync_s", "resyncs", "samples")
 
     def __init__(self, *, drift_ppm: float = DEFAULT_DRIFT_PPM, resync_s: float = DEFAULT_RESYNC_S) -> None:
         self.drift = drift_ppm * 1e-6
         self.resync_s = resync_s
         self._offset_s: float | None = None
         self._last_device_s = 0.0
+        self._last_t_us: int | None = None
         self.resyncs = 0
         self.samples = 0
 
@@ -94,23 +97,31 @@ class DeviceClockMapper:
             return arrival_us - round(latency_s * 1e6)
         raw = arrival_s - device_s
         off = self._offset_s
+        last_t = self._last_t_us
         if off is None or device_s < self._last_device_s:
             off = raw
             if self._offset_s is not None:
                 self.resyncs += 1
+            last_t = None
         else:
             off = min(raw, off + self.drift * (device_s - self._last_device_s))
             if raw - off > self.resync_s:  # the device clock jumped back relative to the host
                 off = raw
                 self.resyncs += 1
+                last_t = None
         self._offset_s = off
         self._last_device_s = device_s
-        return min(round((device_s + off - latency_s) * 1e6), arrival_us)
+        t_us = min(round((device_s + off - latency_s) * 1e6), arrival_us)
+        if last_t is not None and t_us <= last_t:
+            t_us = last_t + 1  # strictly increasing while the minimum settles (bursts at start-up)
+        self._last_t_us = t_us
+        return t_us
 
     def reset(self) -> None:
         """Forget the offset (e.g. after the port was reopened: the device may have restarted)."""
         self._offset_s = None
         self._last_device_s = 0.0
+        self._last_t_us = None
 
 
 # --- samples with their device time -----------------------------------------------------------------

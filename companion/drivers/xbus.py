@@ -179,6 +179,7 @@ class MtData2:
     status_word: int | None = None
     coord: str = "enu"  # coordinate system of the orientation/vectors (XDI bits 2-3)
     unknown_xdis: tuple[int, ...] = field(default=())
+    nbytes: int = field(default=0, compare=False)  # whole frame on the wire (for its transmission time)
 
 
 @dataclass(frozen=True, slots=True)
@@ -197,6 +198,7 @@ class MtData:
     status: int | None = None
     sample_counter: int | None = None
     coord: str = "enu"
+    nbytes: int = field(default=0, compare=False)
 
 
 @dataclass(frozen=True, slots=True)
@@ -342,7 +344,7 @@ def _reals(data: bytes | memoryview, off: int, size: int, prec: int, count: int)
     return _fixed(data, off, prec, count)[0]
 
 
-def decode_mtdata2(payload: bytes | memoryview) -> MtData2 | None:
+def decode_mtdata2(payload: bytes | memoryview, nbytes: int = 0) -> MtData2 | None:
     """Decode an MTData2 payload; None if a packet's size runs past the payload or is inconsistent."""
     n = len(payload)
     i = 0
@@ -414,10 +416,10 @@ def decode_mtdata2(payload: bytes | memoryview) -> MtData2 | None:
             unknown.append(xdi)
         i += size
     return MtData2(pc, stf, stc, quat, euler, acc, facc, gyro, mag, temp, sw,  # type: ignore[arg-type]
-                   COORD_NAMES[coord], tuple(unknown))  # fmt: skip
+                   COORD_NAMES[coord], tuple(unknown), nbytes)  # fmt: skip
 
 
-def decode_mtdata(payload: bytes | memoryview, mode: int, settings: int) -> MtData | None:
+def decode_mtdata(payload: bytes | memoryview, mode: int, settings: int, nbytes: int = 0) -> MtData | None:
     """Decode a legacy MTData payload for ``mode``/``settings``; None if the length does not match."""
     if len(payload) != legacy_payload_length(mode, settings):
         return None
@@ -461,7 +463,7 @@ def decode_mtdata(payload: bytes | memoryview, mode: int, settings: int) -> MtDa
         counter = _U16.unpack_from(payload, off)[0]
         off += 2
     coord = "ned" if settings & SETTINGS_NED else "enu"
-    return MtData(mode, settings, temp, acc, gyro, mag, quat, euler, matrix, status, counter, coord)  # type: ignore[arg-type]
+    return MtData(mode, settings, temp, acc, gyro, mag, quat, euler, matrix, status, counter, coord, nbytes)  # type: ignore[arg-type]
 
 
 def build_mtdata2(packets: Sequence[tuple[int, bytes]]) -> bytes:
@@ -547,33 +549,34 @@ class XbusParser:
                 c["garbage_bytes"] += 1
                 pos += 1
                 continue
+            pos0 = pos
             bid = buf[pos + 1]
             mid = buf[pos + 2]
             payload = bytes(buf[pos + hdr : end - 1])
             c["frames_ok"] += 1
             pos = end
-            msg = self._decode(bid, mid, payload)
+            msg = self._decode(bid, mid, payload, end - pos0)
             if msg is not None:
                 out.append(msg)
         if pos:
             del buf[:pos]
         return out
 
-    def _decode(self, bid: int, mid: int, payload: bytes) -> XbusMessage | None:
+    def _decode(self, bid: int, mid: int, payload: bytes, nbytes: int) -> XbusMessage | None:
         c = self.counters
         if mid == MID_MTDATA2:
-            m2 = decode_mtdata2(payload)
+            m2 = decode_mtdata2(payload, nbytes)
             if m2 is None:
                 c["bad_payloads"] += 1
                 return None
             c["data_messages"] += 1
             return m2
         if mid == MID_MTDATA:
-            m = decode_mtdata(payload, self.legacy_mode, self.legacy_settings)
+            m = decode_mtdata(payload, self.legacy_mode, self.legacy_settings, nbytes)
             if m is None:
                 for mode, settings in _LEGACY_GUESSES:
                     if legacy_payload_length(mode, settings) == len(payload):
-                        m = decode_mtdata(payload, mode, settings)
+                        m = decode_mtdata(payload, mode, settings, nbytes)
                         break
             if m is None:
                 c["bad_payloads"] += 1

@@ -128,7 +128,7 @@ class NovatelEmulator(PtyEmulator):
             bodies = self._bodies(g)
             out = bytearray()
             dop = (g.hdop, g.vdop)
-            for name in ("BESTPOS", "BESTVEL", "PSRDOP"):
+            for name in ("PSRDOP", "BESTPOS", "BESTVEL"):  # a DOP change is logged before the epoch's fix
                 spec = self.logs.get(name)
                 if spec is None:
                     continue
