@@ -22,6 +22,7 @@ import threading
 import time
 import tty
 from collections.abc import Iterator
+from typing import Self
 
 import numpy as np
 
@@ -168,7 +169,7 @@ class PtyEmulator:
 
     # --- thread -----------------------------------------------------------------------------------
 
-    def start(self) -> PtyEmulator:
+    def start(self) -> Self:
         self._stop.clear()
         self._thread = threading.Thread(target=self._run, name=f"emu-{self.name}", daemon=True)
         self._thread.start()
@@ -215,7 +216,7 @@ class PtyEmulator:
             self._tmpdir.cleanup()
             self._tmpdir = None
 
-    def __enter__(self) -> PtyEmulator:
+    def __enter__(self) -> Self:
         return self.start()
 
     def __exit__(self, *exc: object) -> None:

@@ -8,6 +8,8 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
+import datetime as dt
+import itertools
 import math
 from collections.abc import Callable
 from typing import Any
@@ -197,7 +199,8 @@ class TestNovatel:
                 if f.vel_ned_mps is None:  # only when its BESTVEL was corrupted
                     assert corrupted
                     continue
-                np.testing.assert_allclose(f.vel_ned_mps, g.vel_ned_mps, atol=1e-4)
+                assert g.vel_ned_mps is not None
+                np.testing.assert_allclose(np.asarray(f.vel_ned_mps), np.asarray(g.vel_ned_mps), atol=1e-4)
                 assert f.h_acc_m == pytest.approx(0.02, abs=1e-4) and f.v_acc_m == pytest.approx(0.04, abs=1e-4)
                 assert f.num_sats == 15
             else:
@@ -207,7 +210,7 @@ class TestNovatel:
         # the first epochs may precede the first PSRDOP (logged last by the set-up)
         assert sum(math.isfinite(f.hdop) for f in fixes) >= len(fixes) - (5 if corrupted else 2)
         t = [f.t_us for f in fixes]
-        assert all(b > a for a, b in zip(t, t[1:], strict=False))
+        assert all(b > a for a, b in itertools.pairwise(t))
 
     def test_binary_setup_and_values(self) -> None:
         """The LOG commands are answered <OK; binary BESTPOS/BESTVEL/PSRDOP become correct fixes."""
@@ -246,12 +249,13 @@ class TestNmea:
     def test_values(self) -> None:
         """GGA/GSA/GST/RMC/VTG at 10 Hz become fixes with position, velocity (vD from altitude), DOPs, sigmas."""
         gnss = gnss_stream(20, hz=10.0)
-        with NmeaEmulator(gnss) as emu:
+        utc0 = dt.datetime(2026, 12, 13, 23, 59, 59, 500_000, tzinfo=dt.UTC)
+        with NmeaEmulator(gnss, utc0=utc0) as emu:
             got, src = asyncio.run(collect(f"nmea:{emu.path}:115200", lambda g: emu.done.is_set()))
         fixes = [s for s in got if isinstance(s, DeviceGnssSample)]
         assert len(fixes) >= 8 and src.counters["checksum_errors"] == 0
         for f in fixes:
-            tod0 = (23 * 60 + 59) * 60_000 + 50_000
+            tod0 = (23 * 60 + 59) * 60_000 + 59_500
             k = round(((f.utc_tod_ms - tod0) % 86_400_000) / 100)
             g = gnss[k]
             assert (f.lat_deg, f.lon_deg) == pytest.approx((g.lat_deg, g.lon_deg), abs=2e-9)
@@ -259,9 +263,10 @@ class TestNmea:
             assert f.hdop == pytest.approx(g.hdop, abs=0.006) and f.h_acc_m == pytest.approx(0.02, abs=1e-3)
             if f.vel_ned_mps is not None and g.fix_type != FixType.NO_FIX:
                 np.testing.assert_allclose(f.vel_ned_mps, [1.5, -2.5, -0.5], atol=2e-3)
-        # the epoch clock wraps at midnight (utc0 = 23:59:50): mapped times keep increasing
+        # the epoch clock wraps at midnight (utc0 = 23:59:59.5): mapped times keep increasing
+        assert any(f.utc_tod_ms < 1000 for f in fixes) and any(f.utc_tod_ms > 86_399_000 for f in fixes)
         t = [f.t_us for f in fixes]
-        assert all(b > a for a, b in zip(t, t[1:], strict=False))
+        assert all(b > a for a, b in itertools.pairwise(t))
 
 
 class TestSpec:
