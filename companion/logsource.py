@@ -38,6 +38,7 @@ from typing import Any
 import numpy as np
 
 from estimator.geodesy import Origin
+from estimator.quaternion import quat_from_euler_zyx
 from estimator.types import NAN, AttitudeSample, FixType, FloatArray, GnssGeodetic, ImuSample
 
 IntArray = np.ndarray[Any, np.dtype[np.int64]]
@@ -171,24 +172,6 @@ def _windows_for(key: str) -> tuple[tuple[int, int] | None, tuple[int, int] | No
         return None if w is None else (round(w[0] * 1e6), round(w[1] * 1e6))
 
     return us(KNOWN_WINDOWS_S.get(key)), us(KNOWN_STATIC_WINDOWS_S.get(key))
-
-
-def quat_wxyz_from_euler_zyx(roll_rad: FloatArray, pitch_rad: FloatArray, yaw_rad: FloatArray) -> FloatArray:
-    """q_ned_from_body (w, x, y, z) of Z-Y-X Euler angles (yaw, then pitch, then roll), vectorised."""
-    cr, sr = np.cos(0.5 * roll_rad), np.sin(0.5 * roll_rad)
-    cp, sp = np.cos(0.5 * pitch_rad), np.sin(0.5 * pitch_rad)
-    cy, sy = np.cos(0.5 * yaw_rad), np.sin(0.5 * yaw_rad)
-    q = np.stack(
-        [
-            cr * cp * cy + sr * sp * sy,
-            sr * cp * cy - cr * sp * sy,
-            cr * sp * cy + sr * cp * sy,
-            cr * cp * sy - sr * sp * cy,
-        ],
-        axis=-1,
-    )
-    out: FloatArray = q / np.linalg.norm(q, axis=-1, keepdims=True)
-    return out
 
 
 def _fix_type(value: float) -> FixType:
@@ -436,7 +419,7 @@ def _dataflash_from(p: Path, mlog: Any) -> LogData:
     if att_rows:
         a = np.asarray(att_rows, dtype=np.float64)
         att_t = [int(t) for t in a[:, 0]]
-        att_q = quat_wxyz_from_euler_zyx(np.radians(a[:, 1]), np.radians(a[:, 2]), np.radians(a[:, 3]))
+        att_q = quat_from_euler_zyx(np.radians(a[:, 1:4]))  # ATT: degrees, Z-Y-X
     return _build(
         p, "bin", imu_rows, att_t, att_q, gnss,
         origin=None, autopilot="ardupilot", counts=counts, rejected=rejected, notes=notes,
@@ -549,7 +532,7 @@ def _tlog_from(p: Path, mlog: Any) -> LogData:
     if att_euler:
         a = np.asarray(att_euler, dtype=np.float64)
         att_t = [int(t) for t in a[:, 0]]
-        att_q = quat_wxyz_from_euler_zyx(a[:, 1], a[:, 2], a[:, 3])
+        att_q = quat_from_euler_zyx(a[:, 1:4])  # ATTITUDE: rad, Z-Y-X
     elif att_quat:
         a = np.asarray(att_quat, dtype=np.float64)
         att_t = [int(t) for t in a[:, 0]]
