@@ -89,7 +89,7 @@ class TestValidation:
         assert cfg["output.rate_hz"] == 50.0
         assert cfg["outage.recover_s"] == 9.0
         assert cfg["output.odometry"] is True
-        with pytest.raises(ConfigError, match="output.rate_hz"):
+        with pytest.raises(ConfigError, match=r"output\.rate_hz"):
             build_config(None, None, ["output.rate_hz=fast"])
 
     def test_live_set_validated(self) -> None:
