@@ -125,7 +125,7 @@ class ScriptedAutopilot(asyncio.DatagramProtocol):
         self.inp = inp
         self.mav = _mav()
         self.rx_mav = _mav()
-        self.transport: asyncio.DatagramTransport | None = None
+        self.transport: Any = None
         self.received: list[Received] = []
         self.raw_rx: list[tuple[float, bytes]] = []
         self.state = AutopilotState(origin_set=inp.origin is not None)
@@ -134,10 +134,10 @@ class ScriptedAutopilot(asyncio.DatagramProtocol):
         self.service_seen = asyncio.Event()
         self.bad_rx = 0
         self.on_rx = on_rx
+        self.clock: Callable[[], float] = time.monotonic  # receive stamps (offline: the virtual clock)
 
     # -- sending --------------------------------------------------------------------------------
     def connection_made(self, transport: asyncio.BaseTransport) -> None:
-        assert isinstance(transport, asyncio.DatagramTransport)
         self.transport = transport
 
     def send(self, msg: Any) -> None:
@@ -157,7 +157,7 @@ class ScriptedAutopilot(asyncio.DatagramProtocol):
 
     # -- receiving ------------------------------------------------------------------------------
     def datagram_received(self, data: bytes, addr: tuple[str | Any, int]) -> None:
-        wall = time.monotonic()
+        wall = self.clock()
         self.raw_rx.append((wall, data))
         for m in self.rx_mav.parse_buffer(data) or []:
             if m.get_type() == "BAD_DATA":
@@ -239,8 +239,25 @@ def collect_estimates(received: list[Received]) -> tuple[Estimates, list[str]]:
         np.array([m.usec for m in vse], dtype=np.int64),
         np.array([(m.x, m.y, m.z) for m in vse], dtype=np.float64).reshape(-1, 3),
     )
-    texts = [f"{r.msg.severity}: {r.msg.text}" for r in received if r.msg.get_type() == "STATUSTEXT"]
-    return est, texts
+    return est, statustexts(received)
+
+
+def statustexts(received: list[Received]) -> list[str]:
+    """STATUSTEXT messages, with the chunks of a long text (same non-zero ``id``) joined again."""
+    texts: list[str] = []
+    open_ids: dict[tuple[int, int], int] = {}
+    for r in received:
+        m = r.msg
+        if m.get_type() != "STATUSTEXT":
+            continue
+        key = (m.get_srcComponent(), int(getattr(m, "id", 0)))
+        if key[1] and key in open_ids and getattr(m, "chunk_seq", 0) > 0:
+            texts[open_ids[key]] += m.text
+            continue
+        if key[1]:
+            open_ids[key] = len(texts)
+        texts.append(f"{m.severity}: {m.text}")
+    return texts
 
 
 @dataclass(slots=True)
@@ -304,6 +321,76 @@ class LiveStatus:
             self.stream.write("\n")
 
 
+class Player:
+    """Walks the timeline: what the autopilot sends up to a given sensor time (shared online/offline).
+
+    Besides the recorded streams it repeats the last GPS fix at the rate the service asked for, with
+    the same ``time_usec`` (as ArduPilot does), and sends GPS_GLOBAL_ORIGIN every 5 s once it has one.
+    """
+
+    def __init__(self, proto: ScriptedAutopilot) -> None:
+        self.proto = proto
+        self.timeline = build_timeline(proto.inp, proto.mav)
+        self.i = 0
+        self.t_start = self.timeline[0][0]
+        self.sent_at: dict[int, float] = {}  # IMU t_us -> clock of the send (for latency)
+        self._last_gps: Any = None
+        self._last_gps_us = 0
+        self._next_origin_us = self.t_start
+
+    @property
+    def done(self) -> bool:
+        return self.i >= len(self.timeline)
+
+    @property
+    def next_us(self) -> int:
+        return self.timeline[self.i][0]
+
+    def handshake(self) -> None:
+        """Before the streams: a HEARTBEAT and the EKF origin, so the service knows its frame at once."""
+        hb = next(m for _, m in self.timeline if m.get_type() == "HEARTBEAT")
+        self.proto.send(hb)
+        self.proto.send_origin()
+
+    def play_until(self, due_us: int, clock: Callable[[], float]) -> None:
+        proto, tl = self.proto, self.timeline
+        while self.i < len(tl) and tl[self.i][0] <= due_us:
+            t_us, msg = tl[self.i]
+            proto.now_us = t_us
+            kind = msg.get_type()
+            if kind == "GPS_RAW_INT":
+                self._last_gps, self._last_gps_us = msg, t_us
+            proto.send(msg)
+            if kind == "HIGHRES_IMU":
+                self.sent_at[t_us] = clock()
+                want = proto.state.interval_requests.get(24)
+                interval_us = int(want) if want and want > 0 else 0
+                if self._last_gps is not None and interval_us and t_us - self._last_gps_us >= interval_us:
+                    proto.send(self._last_gps)
+                    self._last_gps_us = t_us
+            self.i += 1
+        if proto.origin is not None and proto.now_us >= self._next_origin_us:
+            proto.send_origin()
+            self._next_origin_us = proto.now_us + 5_000_000
+
+    def progress(self) -> str:
+        return (f"replay {self.proto.inp.name}: {100.0 * self.i / len(self.timeline):5.1f}% "
+                f"({(self.proto.now_us - self.t_start) / 1e6:.0f} s sensor time)")
+
+
+def finish(proto: ScriptedAutopilot, player: Player, **extra: Any) -> ReplayResult:
+    """Score what the service sent back."""
+    est, texts = collect_estimates(proto.received)
+    lat = np.array([r - player.sent_at[t] for t, r in zip(est.t_us.tolist(), est.rx_wall_s.tolist(), strict=True)
+                    if t in player.sent_at])
+    sc = score(proto.inp, est, latencies_s=lat, statustext=texts)
+    sc.extra["source_set_changes"] = proto.state.source_set_changes
+    sc.extra["interval_requests"] = {str(k): v for k, v in proto.state.interval_requests.items()}
+    sc.extra["bad_datagrams"] = proto.bad_rx
+    sc.extra.update(extra)
+    return ReplayResult(proto.inp, est, sc, proto.state, proto.received, proto.raw_rx)
+
+
 async def run_online(
     inp: ReplayInput,
     host: str,
@@ -318,72 +405,33 @@ async def run_online(
     loop = asyncio.get_running_loop()
     proto = ScriptedAutopilot(inp, on_rx=live.on_rx if live else None)
     transport, _ = await loop.create_datagram_endpoint(lambda: proto, remote_addr=(host, port))
+    player = Player(proto)
     try:
-        timeline = build_timeline(inp, proto.mav)
         # Heartbeats until the service answers (it learns our address from the first datagram).
         deadline = time.monotonic() + wait_service_s
-        hb = timeline[0][1] if timeline and timeline[0][1].get_type() == "HEARTBEAT" else None
         while not proto.service_seen.is_set():
             if time.monotonic() > deadline:
                 raise TimeoutError(f"no MAVLink from the service at {host}:{port} within {wait_service_s:.0f} s")
-            if hb is not None:
-                proto.send(hb)
-            proto.send_origin()
+            player.handshake()
             with contextlib.suppress(TimeoutError):
                 await asyncio.wait_for(proto.service_seen.wait(), 0.25)
-        t_start = timeline[0][0]
         wall0 = time.monotonic() + 0.05
-        sent_wall: dict[int, float] = {}
-        n = len(timeline)
-        i = 0
-        next_origin_us = t_start
-        last_prog = 0.0
-        last_gps: Any = None
-        last_gps_sent_us = 0
-        gps_interval_us = 200_000
-        while i < n:
-            due_us = t_start + int((time.monotonic() - wall0) * speed * 1e6)
-            if timeline[i][0] > due_us:
-                await asyncio.sleep(min(0.02, (timeline[i][0] - due_us) / 1e6 / speed))
+        last_prog = time.monotonic()
+        while not player.done:
+            due_us = player.t_start + int((time.monotonic() - wall0) * speed * 1e6)
+            if player.next_us > due_us:
+                await asyncio.sleep(min(0.02, (player.next_us - due_us) / 1e6 / speed))
                 continue
-            while i < n and timeline[i][0] <= due_us:
-                t_us, msg = timeline[i]
-                proto.now_us = t_us
-                if msg.get_type() == "GPS_RAW_INT":
-                    last_gps = msg
-                    last_gps_sent_us = t_us
-                proto.send(msg)
-                if msg.get_type() == "HIGHRES_IMU":
-                    sent_wall[t_us] = time.monotonic()
-                    # An autopilot repeats the last GPS fix at the requested rate with the same time_usec.
-                    want = proto.state.interval_requests.get(24)
-                    if want and want > 0:
-                        gps_interval_us = int(want)
-                    if last_gps is not None and t_us - last_gps_sent_us >= gps_interval_us:
-                        proto.send(last_gps)
-                        last_gps_sent_us = t_us
-                i += 1
-            if proto.origin is not None and proto.now_us >= next_origin_us:
-                proto.send_origin()
-                next_origin_us = proto.now_us + 5_000_000
-            if progress and time.monotonic() - last_prog > 5.0 and live is None:
+            player.play_until(due_us, time.monotonic)
+            if progress and live is None and time.monotonic() - last_prog > 5.0:
                 last_prog = time.monotonic()
-                print(f"replay {inp.name}: {100.0 * i / n:5.1f}% ({(proto.now_us - t_start) / 1e6:.0f} s sensor time)",
-                      file=sys.stderr, flush=True)
+                print(player.progress(), file=sys.stderr, flush=True)
         await asyncio.sleep(tail_s)
     finally:
         transport.close()
     if live:
         live.done()
-    est, texts = collect_estimates(proto.received)
-    lat = np.array([r - sent_wall[t] for t, r in zip(est.t_us.tolist(), est.rx_wall_s.tolist(), strict=True)
-                    if t in sent_wall])
-    sc = score(inp, est, latencies_s=lat, statustext=texts)
-    sc.extra["source_set_changes"] = proto.state.source_set_changes
-    sc.extra["interval_requests"] = {str(k): v for k, v in proto.state.interval_requests.items()}
-    sc.extra["bad_datagrams"] = proto.bad_rx
-    sc.extra["speed"] = speed
-    return ReplayResult(inp, est, sc, proto.state, proto.received, proto.raw_rx)
+    return finish(proto, player, speed=speed, mode="online")
 
 
 def spawn_service(port: int, record_dir: Path, extra: list[str] | None = None) -> subprocess.Popen[bytes]:
