@@ -17,11 +17,16 @@ Accelerometer and gyro, per axis and independently (``ImuConfig``):
   instantaneous frequency) and **sampled instantaneously** at the IMU rate without an anti-alias
   filter, so lines above Nyquist fold to ``|f - k fs|``; plus broadband airframe vibration generated
   as white noise at ``internal_rate_hz``, filtered by the same isolator in the time domain and picked at
-  the sample instants (so it aliases too).
+  the sample instants (so it aliases too). Vibration is bounded motion, so the broadband part has
+  no content near DC: it is high-passed (2nd order, ``broadband_highpass_hz``) before the isolator.
 
 AHRS orientation (``AhrsConfig``): roll, pitch and heading errors = constant (per seed) +
 Gauss-Markov + white + a dynamic error, ``-dynamic_gain x`` the low-passed manoeuvre tilt (an AHRS
-that partly takes the specific force for gravity drifts toward level in sustained accelerations).
+that partly takes the specific force for gravity drifts toward level in sustained accelerations),
+plus, on roll/pitch, the tilt the AHRS takes from its **own** accelerometer bias: it levels to the
+biased accelerometer (time constant ``level_tau_s``), so pitch error = +b_x / g and roll error
+= -b_y / g (FRD). That part is coherent with the IMU stream: a navigator using both sees the bias
+and the tilt cancel in hover, as with a real unit whose AHRS shares the accelerometers.
 """
 
 from __future__ import annotations
@@ -119,7 +124,7 @@ def simulate_vibration(rng: np.random.Generator, vib: VibrationConfig, t_s: Floa
         acc += gain[:, None] * amp_acc[None] * np.sin(arg + phase0[0][None])
         gyro += gain[:, None] * amp_gyro[None] * np.sin(arg + phase0[1][None])
     if vib.broadband_acc_mps2_rthz > 0.0 or vib.broadband_gyro_radps_rthz > 0.0:
-        from scipy.signal import bilinear, lfilter
+        from scipy.signal import bilinear, butter, lfilter, sosfilt
 
         fs = vib.internal_rate_hz
         t0, t1 = float(t_s[0]), float(t_s[-1])
@@ -130,10 +135,14 @@ def simulate_vibration(rng: np.random.Generator, vib: VibrationConfig, t_s: Floa
         b, a = bilinear([wn_w**2], [1.0, 2.0 * vib.isolator_zeta * wn_w, wn_w**2], fs)
         idx = np.clip(np.rint((t_s - t0) * fs).astype(int), 0, m - 1)
         settle = int(fs * 2.0)  # start the filter 2 s early so it is in steady state
+        hp = butter(2, min(vib.broadband_highpass_hz, 0.45 * fs), btype="highpass", fs=fs, output="sos") \
+            if vib.broadband_highpass_hz > 0.0 else None
         for density, out in ((vib.broadband_acc_mps2_rthz, acc), (vib.broadband_gyro_radps_rthz, gyro)):
             if density <= 0.0:
                 continue
             w = rng.standard_normal((m + settle, 3)) * density * math.sqrt(fs)
+            if vib.broadband_highpass_hz > 0.0:
+                w = sosfilt(hp, w, axis=0)
             out += lfilter(b, a, w, axis=0)[settle:][idx]
     return acc, gyro
 
@@ -165,9 +174,13 @@ def simulate_imu(rng: np.random.Generator, cfg: ImuConfig, t_s: FloatArray, acc_
     return acc, gyro, ImuErrors(acc_bias, gyro_bias, acc_vib, gyro_vib)
 
 
-def simulate_ahrs(rng: np.random.Generator, cfg: AhrsConfig, t_s: FloatArray, euler_true_rad: FloatArray
+def simulate_ahrs(rng: np.random.Generator, cfg: AhrsConfig, t_s: FloatArray, euler_true_rad: FloatArray,
+                  acc_bias_body_mps2: FloatArray | None = None, g_mps2: float = 9.80665
                   ) -> tuple[FloatArray, FloatArray]:
-    """AHRS Euler angles (roll, pitch, yaw; rad) at ``t_s`` and their errors, both (N, 3)."""
+    """AHRS Euler angles (roll, pitch, yaw; rad) at ``t_s`` and their errors, both (N, 3).
+
+    ``acc_bias_body_mps2`` (N, 3): the IMU's accelerometer bias at ``t_s`` (for the levelling error).
+    """
     n = t_s.size
     dt = float(np.median(np.diff(t_s))) if n > 1 else 0.01
     d = math.radians
@@ -177,6 +190,12 @@ def simulate_ahrs(rng: np.random.Generator, cfg: AhrsConfig, t_s: FloatArray, eu
     white = rng.standard_normal((n, 3)) * np.array(
         [d(cfg.roll_pitch_white_deg)] * 2 + [d(cfg.heading_white_deg)])
     err = const[None] + np.hstack([gm_rp, gm_h]) + white
+    if acc_bias_body_mps2 is not None and n:
+        from scipy.signal import lfilter as _lf
+
+        a_lvl = math.exp(-dt / cfg.level_tau_s)
+        tilt_b = np.stack([-acc_bias_body_mps2[:, 1], acc_bias_body_mps2[:, 0]], axis=-1) / g_mps2
+        err[:, :2] += _lf([1.0 - a_lvl], [1.0, -a_lvl], tilt_b, axis=0, zi=tilt_b[:1] * a_lvl)[0]
     if cfg.dynamic_gain > 0.0 and n:
         from scipy.signal import lfilter
 

@@ -104,6 +104,7 @@ class VibrationConfig:
     rpm_jitter_tau_s: float = 2.0
     broadband_acc_mps2_rthz: float = 0.05  # airframe random vibration density before the isolators
     broadband_gyro_radps_rthz: float = 0.002
+    broadband_highpass_hz: float = 8.0  # vibration is bounded motion: no content near DC (2nd-order high-pass)
     isolator_fn_hz: float = 18.0  # wire-rope isolators as a 2nd-order low-pass
     isolator_zeta: float = 0.2
     internal_rate_hz: float = 2000.0  # rate at which the broadband part is generated and filtered
@@ -134,12 +135,14 @@ class ImuConfig:
 
 @dataclass(frozen=True, slots=True)
 class AhrsConfig:
-    """The IMU's orientation output: constant + slowly varying (Gauss-Markov) + white + dynamic error."""
+    """The IMU's orientation output: its own accelerometer-bias tilt, constant, slowly varying
+    (Gauss-Markov), white and dynamic errors (see ``sitl.imu_model``)."""
 
     rate_hz: float = 0.0  # 0 = the IMU rate
-    roll_pitch_const_deg: float = 0.3
-    roll_pitch_gm_deg: float = 0.25
+    roll_pitch_const_deg: float = 0.4  # calibration/alignment of the AHRS frame (per power-up)
+    roll_pitch_gm_deg: float = 0.05  # what varies apart from the accelerometer-bias tilt (temperature)
     roll_pitch_tau_s: float = 60.0
+    level_tau_s: float = 5.0  # time constant with which the AHRS levels to its accelerometer (bias tilt)
     roll_pitch_white_deg: float = 0.05
     heading_const_deg: float = 0.6
     heading_gm_deg: float = 0.5
@@ -451,7 +454,7 @@ def parse_scenario(data: dict[str, Any], source: str = "<scenario>") -> Scenario
     ra = _Reader(data.get("ahrs", {}), f"{source}: [ahrs]")
     ra.check_keys({f.name for f in dataclasses.fields(AhrsConfig)})
     ahrs = AhrsConfig(**_read_record(AhrsConfig, ra, AhrsConfig(), positive=("roll_pitch_tau_s",
-                      "heading_tau_s", "dynamic_tau_s")))
+                      "heading_tau_s", "dynamic_tau_s", "level_tau_s")))
     gnss = _read_gnss(data.get("gnss", {}), f"{source}: [gnss]")
 
     outs_raw = data.get("outages", [])
@@ -507,7 +510,7 @@ def _read_imu(raw: Any, where: str) -> ImuConfig:
     rvib.check_keys({f.name for f in dataclasses.fields(VibrationConfig)})
     vib = VibrationConfig(**_read_record(VibrationConfig, rvib, base.vibration, positive=(
         "rotor_rpm", "tail_ratio", "engine_ratio", "rpm_jitter_tau_s", "isolator_fn_hz", "isolator_zeta",
-        "internal_rate_hz")))
+        "internal_rate_hz", "broadband_highpass_hz")))
     out = dataclasses.replace(base, **vals, vibration=vib)
     if vib.enabled and vib.internal_rate_hz < 2.0 * out.rate_hz:
         raise rvib.fail("internal_rate_hz", vib.internal_rate_hz, f"at least twice rate_hz ({out.rate_hz:g})")

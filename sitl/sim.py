@@ -204,7 +204,8 @@ def simulate(scenario: Scenario, seed: int | None = None) -> SimFlight:
     # AHRS on a subset of the IMU instants (every m-th sample)
     step = max(1, round(sc.imu.rate_hz / sc.ahrs_rate_hz))
     idx = np.arange(0, n_imu, step)
-    eul_ahrs, ahrs_err = simulate_ahrs(r_ahrs, sc.ahrs, t_s[idx], euler[idx])
+    eul_ahrs, ahrs_err = simulate_ahrs(r_ahrs, sc.ahrs, t_s[idx], euler[idx], errors.acc_bias_mps2[idx],
+                                       float(traj.g_ned_mps2[2]))
     q_ahrs = make_continuous(quat_from_rot(rot_from_euler(eul_ahrs)))
     ahrs = [AttitudeSample(int(t_us[i]), q_ahrs[j]) for j, i in enumerate(idx)]
 

@@ -136,6 +136,18 @@ class TestVibration:
         assert abs(acc_err[:, 2].mean()) < 0.01
         assert np.abs(acc_err[:, :2]).max() > 0.0  # broadband on every axis
 
+    def test_broadband_vibration_has_no_content_near_dc(self) -> None:
+        """Vibration is bounded motion: integrated over 60 s it adds almost no velocity error."""
+        vib = dataclasses.replace(self.VIB, rotor_1rev_acc_mps2=(0.0, 0.0, 0.0), engine_1x_acc_mps2=(0.0, 0.0, 0.0),
+                                  broadband_acc_mps2_rthz=0.05)
+        cfg = dataclasses.replace(SILENT, vibration=vib)
+        _, acc_err, _ = _run(cfg, 60.0, seed=3)
+        assert acc_err.std() > 0.15  # strong vibration ...
+        vel_err = np.cumsum(acc_err, axis=0) / 100.0
+        # ... yet far below the 0.05 * sqrt(60) = 0.39 m/s a white noise of that density would give (what is
+        # left is the part above 50 Hz folded onto low frequencies by the sampling)
+        assert np.abs(vel_err).max() < 0.1
+
     def test_default_mti_helicopter_vibration_level(self) -> None:
         """The default two-stroke vibration after the isolators is of order 0.5-1 m/s^2 and 1-2 deg/s RMS."""
         _, acc_err, gyro = _run(ImuConfig(), 30.0)
@@ -154,6 +166,17 @@ class TestAhrs:
         rms = np.degrees(np.sqrt(np.mean(errs**2, axis=0)))
         assert 0.25 < rms[0] < 0.7 and 0.25 < rms[1] < 0.7
         assert 0.5 < rms[2] < 1.3
+
+    def test_ahrs_levels_to_its_own_accelerometer_bias(self) -> None:
+        """The AHRS tilt error follows the IMU's accelerometer bias: pitch +b_x/g, roll -b_y/g."""
+        cfg = dataclasses.replace(AhrsConfig(), roll_pitch_const_deg=0.0, roll_pitch_gm_deg=0.0,
+                                  roll_pitch_white_deg=0.0, dynamic_gain=0.0, level_tau_s=2.0)
+        n = 400
+        t = np.arange(n, dtype=np.float64) * 0.1
+        bias = np.tile([0.05, -0.03, 0.0], (n, 1))
+        _, err = simulate_ahrs(np.random.default_rng(0), cfg, t, np.zeros((n, 3)), bias, 9.8)
+        assert err[-1, 1] == pytest.approx(0.05 / 9.8, rel=1e-6)
+        assert err[-1, 0] == pytest.approx(0.03 / 9.8, rel=1e-6)
 
     def test_dynamic_error_pulls_toward_level_in_sustained_tilt(self) -> None:
         """In a sustained 15 deg bank the AHRS under-reads roll by about dynamic_gain x 15 deg."""
