@@ -29,7 +29,7 @@ from __future__ import annotations
 import csv
 import math
 import re
-from collections.abc import Iterable
+from collections.abc import Iterable, Iterator
 from dataclasses import dataclass, field
 from functools import cached_property
 from pathlib import Path
@@ -453,6 +453,15 @@ def _df_time_us(d: dict[str, Any]) -> int:
 
 
 def _read_tlog(p: Path) -> LogData:
+    try:
+        data = p.read_bytes()
+    except OSError as exc:
+        raise LogError(f"{p}: cannot read: {exc}") from exc
+    notes: list[str] = []
+    fast = _tlog_records_fast(data)
+    if fast is not None:
+        return _tlog_from(p, iter(fast), notes)
+    # something did not frame or failed its CRC: pymavlink's robust parser resynchronises and counts
     from pymavlink import mavutil
 
     try:
@@ -460,15 +469,59 @@ def _read_tlog(p: Path) -> LogData:
     except Exception as exc:
         raise LogError(f"{p}: cannot open as a telemetry log: {exc}") from exc
     try:
-        return _tlog_from(p, mlog)
+        return _tlog_from(p, _tlog_records_robust(mlog, notes), notes)
     finally:
         mlog.close()
 
 
-def _tlog_from(p: Path, mlog: Any) -> LogData:
+def _tlog_records_fast(data: bytes) -> list[tuple[Any, float]] | None:
+    """(message, record time in us) of a clean tlog; None at the first record that is not a whole frame.
+
+    Each record is an 8-byte big-endian time stamp and one MAVLink frame whose length the header gives,
+    so frames are cut without pymavlink's byte-by-byte state machine; ``MAVLink.decode`` still checks
+    every CRC. About twice as fast as ``mavlogfile``; any irregularity falls back to the robust parser.
+    """
+    from pymavlink.dialects.v20 import ardupilotmega as mavlink
+
+    mav = mavlink.MAVLink(None)
+    out: list[tuple[Any, float]] = []
+    i, end = 0, len(data)
+    while i < end:
+        if i + 10 > end:
+            return None
+        magic = data[i + 8]
+        if magic == 0xFD:  # MAVLink 2: 10-byte header, payload, CRC, optional 13-byte signature
+            flen = 12 + data[i + 9] + (13 if data[i + 10] & 0x01 else 0)
+        elif magic == 0xFE:  # MAVLink 1
+            flen = 8 + data[i + 9]
+        else:
+            return None
+        if i + 8 + flen > end:
+            return None
+        try:
+            msg = mav.decode(bytearray(data[i + 8 : i + 8 + flen]))
+        except Exception:  # CRC or unknown message: let the robust parser deal with the file
+            return None
+        out.append((msg, int.from_bytes(data[i : i + 8], "big") * 1.0))
+        i += 8 + flen
+    return out
+
+
+def _tlog_records_robust(mlog: Any, notes: list[str]) -> Iterator[tuple[Any, float]]:
+    while True:
+        try:
+            msg = mlog.recv_msg()
+        except Exception as exc:
+            notes.append(f"stopped at an unreadable record: {exc}")
+            return
+        if msg is None:
+            return
+        yield msg, float(getattr(msg, "_timestamp", NAN)) * 1e6
+
+
+def _tlog_from(p: Path, records: Iterator[tuple[Any, float]], notes: list[str]) -> LogData:
     counts: dict[str, int] = {}
     rejected: dict[str, int] = {}
-    notes: list[str] = []
     imu: dict[str, list[tuple[float, ...]]] = {"HIGHRES_IMU": [], "SCALED_IMU": [], "RAW_IMU": []}
     att_euler: list[tuple[float, float, float, float]] = []
     att_quat: list[tuple[float, float, float, float, float]] = []
@@ -476,20 +529,11 @@ def _tlog_from(p: Path, mlog: Any) -> LogData:
     offsets_us: list[float] = []  # record time minus message time, from the IMU stream
     origin: Origin | None = None
     autopilot: str | None = None
-    while True:
-        try:
-            msg = mlog.recv_msg()
-        except Exception as exc:
-            rejected["unparsable_tail"] = 1
-            notes.append(f"stopped at an unreadable record: {exc}")
-            break
-        if msg is None:
-            break
+    for msg, rec_us in records:
         kind = msg.get_type()
         counts[kind] = counts.get(kind, 0) + 1
         if kind == "BAD_DATA":
             continue
-        rec_us = float(getattr(msg, "_timestamp", NAN)) * 1e6
         if kind == "HIGHRES_IMU":
             imu[kind].append((msg.time_usec, msg.xacc, msg.yacc, msg.zacc, msg.xgyro, msg.ygyro, msg.zgyro))
             if len(offsets_us) < 2000:
@@ -511,6 +555,8 @@ def _tlog_from(p: Path, mlog: Any) -> LogData:
             autopilot = _MAV_AUTOPILOT[msg.autopilot]
     if counts.get("BAD_DATA"):
         rejected["bad_data"] = counts["BAD_DATA"]
+    if any(n.startswith("stopped at an unreadable record") for n in notes):
+        rejected["unparsable_tail"] = 1
 
     # one IMU stream only, the best one present (never mixed)
     imu_rows: list[tuple[float, ...]] = []

@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 
 from companion.logsource import LogError, read_log, write_imu_csv
-from estimator.types import FixType
+from estimator.types import FixType, GnssGeodetic
 
 DATA = Path(__file__).resolve().parents[3] / "shared" / "data" / "flightlogs"
 LOG171 = "ardupilot-copter-quad-ac33dev-2015-log171"
@@ -105,6 +105,30 @@ class TestRealLogs:
         assert all(g.vel_ned_mps is not None and np.isfinite(g.vel_ned_mps[2]) for g in b.gnss)
         assert all(g.vel_ned_mps is not None and np.isnan(g.vel_ned_mps[2]) for g in t.gnss)
         assert b.window_us == (85_000_000, 215_000_000) and b.static_window_us is not None
+
+    def test_fast_tlog_path_equals_pymavlink_mavlogfile(self) -> None:
+        """The header-framed fast reader gives exactly what pymavlink's robust mavlogfile gives."""
+        from pymavlink import mavutil
+
+        from companion import logsource
+
+        path = DATA / "tlog" / "inertialnav-quad-f450-2015-gpsglitch.tlog"
+        fast = _read_cached(path)
+        mlog = mavutil.mavlink_connection(str(path), robust_parsing=True)
+        try:
+            slow = logsource._tlog_from(path, logsource._tlog_records_robust(mlog, []), [])
+        finally:
+            mlog.close()
+        assert fast.counts == slow.counts
+        assert np.array_equal(fast.imu_t_us, slow.imu_t_us)
+        assert np.array_equal(fast.imu_acc_body_mps2, slow.imu_acc_body_mps2)
+        assert np.array_equal(fast.att_q_ned_from_body_wxyz, slow.att_q_ned_from_body_wxyz)
+
+        def key(g: GnssGeodetic) -> tuple[object, ...]:
+            return (g.t_us, g.lat_deg, g.lon_deg, g.alt_m, g.fix_type, g.num_sats, str(g.vel_ned_mps))
+
+        assert [key(g) for g in fast.gnss] == [key(g) for g in slow.gnss]
+        assert fast.origin == slow.origin
 
     def test_px4_csv_export_equals_tlog(self) -> None:
         """The pyulog CSV export and its tlog conversion agree (IMU, attitude, GPS accuracies)."""
