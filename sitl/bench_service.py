@@ -1,0 +1,212 @@
+"""``sitl bench service``: latency and throughput of the real service (`companion run`) over loopback UDP.
+
+The service runs as its own process (as in flight); this process plays a minimal autopilot (HIGHRES_IMU,
+ATTITUDE_QUATERNION, GPS_RAW_INT, HEARTBEAT, SYSTEM_TIME from a level constant-velocity flight) and
+measures, printing the figures:
+
+- latency: wall time from sending an IMU message to receiving the VISION_POSITION_ESTIMATE stamped with
+  that sample's time (p50 / p99 / max), at 100 Hz and 400 Hz input, in real time;
+- CPU: the service process's user+system CPU as % of one core during the 100 Hz real-time run;
+- throughput: the highest replay speed-up of a 100 Hz stream at which every estimate still comes out
+  (output at the IMU rate, so each IMU sample must produce one) and the service does not fall behind
+  (the last estimate arrives within 0.5 s of the last IMU message).
+
+Goals (issue 4): p99 < 2 ms at 100 Hz; 400 Hz sustained; 10x replay without drops; < 10 % CPU at 100 Hz.
+"""
+
+from __future__ import annotations
+
+import argparse
+import asyncio
+import contextlib
+import math
+import os
+import socket
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+from typing import Any
+
+G = 9.80665
+T0_US = 30_000_000
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--seconds", type=float, default=10.0, help="real-time duration of each latency run")
+    parser.add_argument("--replay-seconds", type=float, default=20.0, help="sensor time of each replay run")
+    parser.add_argument("--speeds", default="2,5,10,20,40", help="replay speed-ups to try, in order")
+    parser.add_argument("--quick", action="store_true", help="short runs (a smoke test of the benchmark)")
+
+
+class _Autopilot(asyncio.DatagramProtocol):
+    def __init__(self, rate_hz: float) -> None:
+        from pymavlink.dialects.v20 import ardupilotmega as mav2
+
+        self.mav2 = mav2
+        self.mav = mav2.MAVLink(None, srcSystem=1, srcComponent=1)
+        self.rx = mav2.MAVLink(None)
+        self.rx.robust_parsing = True
+        self.transport: Any = None
+        self.dt_us = int(round(1e6 / rate_hz))
+        self.sent_wall: dict[int, float] = {}
+        self.est_wall: dict[int, float] = {}
+        self.heard = asyncio.Event()
+        self.n_imu = 0
+
+    def connection_made(self, transport: Any) -> None:
+        self.transport = transport
+
+    def error_received(self, exc: Exception) -> None:
+        pass
+
+    def datagram_received(self, data: bytes, addr: Any) -> None:
+        now = time.perf_counter()
+        for m in self.rx.parse_buffer(data) or []:
+            t = m.get_type()
+            if t == "VISION_POSITION_ESTIMATE":
+                self.est_wall[int(m.usec)] = now
+            elif t == "HEARTBEAT":
+                self.heard.set()
+            elif t == "COMMAND_LONG":
+                self.send(self.mav.command_ack_encode(m.command, 0, 0, 0, m.get_srcSystem(), m.get_srcComponent()))
+
+    def send(self, msg: Any) -> None:
+        self.transport.sendto(msg.pack(self.mav))
+        self.mav.seq = (self.mav.seq + 1) % 256
+
+    def heartbeat(self) -> None:
+        m = self.mav2
+        self.send(self.mav.heartbeat_encode(m.MAV_TYPE_HELICOPTER, m.MAV_AUTOPILOT_ARDUPILOTMEGA, 0, 0, 4))
+
+    def step(self, t_us: int) -> None:
+        k = (t_us - T0_US) // self.dt_us
+        per_s = 1_000_000 // self.dt_us
+        if k % per_s == 0:
+            self.heartbeat()
+            self.send(self.mav.system_time_encode(0, t_us // 1000))
+            if k == 0:
+                self.send(self.mav.gps_global_origin_encode(473977420, 85455940, 488000, t_us))
+        self.send(self.mav.highres_imu_encode(t_us, 0.0, 0.0, -G, 0.0, 0.0, 0.0, 0, 0, 0, 0, 0, 0, 0, 0x3F))
+        self.sent_wall[t_us] = time.perf_counter()
+        self.n_imu += 1
+        if k % max(1, per_s // 25) == 0:
+            self.send(self.mav.attitude_quaternion_encode(t_us // 1000, 1.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0))
+        if k % max(1, per_s // 10) == 0:
+            fix_t = t_us - (t_us - T0_US) % 200_000
+            north_m = 3.0 * (fix_t - T0_US) * 1e-6
+            lat_e7 = 473977420 + round(north_m / 0.011131884502145034)
+            self.send(self.mav.gps_raw_int_encode(fix_t, 6, lat_e7, 85455940, 488000, 121, 200, 300, 0, 10,
+                                                  0, 300, 300, 100, 0, 0))
+
+
+def _free_port() -> int:
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+        s.bind(("127.0.0.1", 0))
+        return int(s.getsockname()[1])
+
+
+def _spawn(port: int, sets: list[str], log_path: Path) -> subprocess.Popen[bytes]:
+    exe = Path(sys.executable).with_name("companion")
+    cmd = [str(exe)] if exe.exists() else [sys.executable, "-m", "companion.cli"]
+    cmd += ["run", "--autopilot", f"udpin:127.0.0.1:{port}", "--no-record", "--log-format", "json"]
+    for s in sets:
+        cmd += ["--set", s]
+    return subprocess.Popen(cmd, stdout=log_path.open("wb"), stderr=subprocess.STDOUT)
+
+
+def _cpu_s(pid: int) -> float:
+    with open(f"/proc/{pid}/stat", encoding="ascii") as fh:
+        fields = fh.read().rsplit(")", 1)[1].split()
+    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+
+
+async def _run(rate_hz: float, duration_s: float, speed: float, sets: list[str], cpu_pid_box: list[int],
+               tmp: Path) -> dict[str, float]:
+    port = _free_port()
+    proc = _spawn(port, sets, tmp / f"service-{rate_hz:g}-{speed:g}.log")
+    loop = asyncio.get_running_loop()
+    ap = _Autopilot(rate_hz)
+    transport, _ = await loop.create_datagram_endpoint(lambda: ap, remote_addr=("127.0.0.1", port))
+    out: dict[str, float] = {}
+    try:
+        deadline = time.monotonic() + 30.0
+        while not ap.heard.is_set():
+            if time.monotonic() > deadline or proc.poll() is not None:
+                raise RuntimeError("the service did not answer (see its log in " + str(tmp) + ")")
+            ap.heartbeat()
+            ap.send(ap.mav.gps_global_origin_encode(473977420, 85455940, 488000, T0_US))
+            with contextlib.suppress(TimeoutError):
+                await asyncio.wait_for(ap.heard.wait(), 0.2)
+        t = T0_US
+        end = T0_US + int(duration_s * 1e6)
+        wall0 = time.perf_counter()
+        cpu0: float | None = None
+        cpu_wall0 = 0.0
+        while t < end:
+            due = T0_US + int((time.perf_counter() - wall0) * speed * 1e6)
+            while t <= due and t < end:
+                ap.step(t)
+                t += ap.dt_us
+            if cpu0 is None and t - T0_US > 3_000_000:
+                cpu0, cpu_wall0 = _cpu_s(proc.pid), time.perf_counter()
+            await asyncio.sleep(0.0005)
+        last_sent = time.perf_counter()
+        if cpu0 is not None:
+            out["cpu_pct"] = 100.0 * (_cpu_s(proc.pid) - cpu0) / (time.perf_counter() - cpu_wall0)
+        await asyncio.sleep(1.0)
+        lat = sorted((ap.est_wall[k] - ap.sent_wall[k]) * 1e3 for k in ap.est_wall if k in ap.sent_wall)
+        if lat:
+            out["p50_ms"] = lat[len(lat) // 2]
+            out["p99_ms"] = lat[min(len(lat) - 1, int(len(lat) * 0.99))]
+            out["max_ms"] = lat[-1]
+        first_est = min(ap.est_wall) if ap.est_wall else end
+        expected = sum(1 for k in ap.sent_wall if k >= first_est)
+        out["estimates"] = float(len(ap.est_wall))
+        out["expected"] = float(expected)
+        out["behind_s"] = (max(ap.est_wall.values()) - last_sent) if ap.est_wall else math.inf
+    finally:
+        transport.close()
+        proc.terminate()
+        try:
+            proc.wait(5)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+            proc.wait()
+    cpu_pid_box.append(proc.pid)
+    return out
+
+
+def run(args: argparse.Namespace) -> int:
+    secs = 4.0 if args.quick else float(args.seconds)
+    replay_s = 8.0 if args.quick else float(args.replay_seconds)
+    speeds = [float(s) for s in str(args.speeds).split(",") if s.strip()]
+    if args.quick:
+        speeds = speeds[:2]
+    tmp = Path(tempfile.mkdtemp(prefix="bench-service-"))
+    box: list[int] = []
+    print("sitl bench service: the real `companion run` process over loopback UDP")
+    print(f"{'input':>10} {'p50 ms':>8} {'p99 ms':>8} {'max ms':>8} {'CPU %':>7} {'estimates':>10}")
+    for rate in (100.0, 400.0):
+        sets = [f"inputs.imu_rate_hz={rate:g}"]
+        r = asyncio.run(_run(rate, secs, 1.0, sets, box, tmp))
+        cpu = f"{r['cpu_pct']:7.1f}" if "cpu_pct" in r else "      -"
+        print(f"{rate:>7.0f} Hz {r.get('p50_ms', math.nan):8.3f} {r.get('p99_ms', math.nan):8.3f} "
+              f"{r.get('max_ms', math.nan):8.2f} {cpu} {int(r['estimates']):>10}")
+    print()
+    print("replay of a 100 Hz stream, estimates at the IMU rate (every sample must produce one)")
+    print(f"{'speed-up':>9} {'estimates':>10} {'expected':>9} {'behind s':>9} {'p99 ms':>8}  verdict")
+    best = 0.0
+    for sp in speeds:
+        r = asyncio.run(_run(100.0, replay_s, sp, ["output.rate_hz=100", "link.queue_size=100000"], box, tmp))
+        ok = r["estimates"] >= r["expected"] and r["behind_s"] < 0.5
+        print(f"{sp:>8.0f}x {int(r['estimates']):>10} {int(r['expected']):>9} {r['behind_s']:>9.3f} "
+              f"{r.get('p99_ms', math.nan):8.2f}  {'sustained' if ok else 'falls behind / drops'}")
+        if not ok:
+            break
+        best = sp
+    print()
+    print(f"highest replay speed-up sustained without drops: {best:g}x")
+    print("goals: p99 < 2 ms at 100 Hz, 400 Hz sustained, >= 10x replay, < 10 % of a core at 100 Hz")
+    return 0
