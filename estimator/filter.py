@@ -198,6 +198,7 @@ class NavFilter:
         self._Q_base = np.zeros((n, n))
         self._Q_base_att = np.zeros((n, n))
         self._q_att = 0.0
+        self._jit_minus_att = 0.0
         self._Qn = np.zeros((M.N_NOISE, M.N_NOISE))
         self._dop_mode = Mode.NORMAL
         self._forced_outage = False
@@ -358,6 +359,7 @@ class NavFilter:
         Q[M.GYR_B, M.GYR_B] = cfg.gyro_bias_rw**2 * dt * i3  # eq. (20)
         self._Q_base = Q
         self._q_att = 0.25 * qg * dt
+        self._jit_minus_att = cfg.quat_jitter - self._q_att
         self._Q_base_att = Q.copy()
         self._Q_base_att[M.QUAT, M.QUAT] = self._q_att * np.eye(4)
         qn = np.zeros(M.N_NOISE)
@@ -378,7 +380,7 @@ class NavFilter:
     def _additive_Q(self, q: FloatArray) -> FloatArray:
         """Q of the additive form for the cached dt: base (with 0.25 σ_g² dt I on q) + rank-1 term."""
         Q = self._Q_base_att.copy()
-        Q[M.QUAT, M.QUAT] += (self.config.quat_jitter - self._q_att) * np.outer(q, q)
+        Q[M.QUAT, M.QUAT] += (self._jit_minus_att * q)[:, None] * q[None, :]
         return Q
 
     def predict(self, imu: ImuSample) -> None:
@@ -401,7 +403,7 @@ class NavFilter:
                 self._reject_imu("non-finite or malformed sample")
                 return
             acc, gyro = acc_s, gyro_s
-        elif not math.isfinite(float(acc.sum()) + float(gyro.sum())):
+        elif not math.isfinite(float(acc @ acc) + float(gyro @ gyro)):
             self._reject_imu("non-finite or malformed sample")
             return
         dt = (int(imu.t_us) - self._t_us) * 1e-6

@@ -182,47 +182,50 @@ def propagate(
 
     ``W`` ``(N, 15)`` holds the process-noise rows of the augmented form (None: additive form).
     The products are written as outer products times constant tensors (``_XI_BILIN``, ``_CROSS_BILIN``,
-    ``_ROT_TRILIN``): a handful of numpy calls per step for the whole batch (the hot path).
+    ``_ROT_TRILIN``): about 40 numpy calls per step for the whole batch (the hot path).
     """
     n = X.shape[0]
-    wbar = gyro_body_radps - X[:, GYR_B]  # Lau et al. eq. (17)
+    # Work on the transposed copy Z (19, N): every state block is then a contiguous row block, which
+    # halves the per-call cost of numpy on these small arrays. Rows in, rows out.
+    Z = X.T.copy()
+    wbar = gyro_body_radps[:, None] - Z[GYR_B]  # Lau et al. eq. (17)
     if rate_corr_body_radps is not None:
-        wbar = wbar - rate_corr_body_radps
+        wbar -= rate_corr_body_radps[:, None]
     if W is not None:
-        wbar = wbar - W[:, NOISE_GYR]
+        WT = W.T
+        wbar -= WT[NOISE_GYR]
     theta = wbar * dt_s
     # exp(θ) = [cos(|θ|/2), sin(|θ|/2)/|θ| θ] (eqs. (15)-(16) integrated exactly at constant rate)
-    half = 0.5 * np.sqrt(np.einsum("ij,ij->i", theta, theta))
-    k = np.sin(half) / np.maximum(half, 1e-300) * 0.5
-    q = X[:, QUAT]
+    half = np.sqrt(_QUARTER3 @ (theta * theta))  # (1, N): |θ|/2
+    k = np.sin(half) / np.maximum(half, 1e-300)  # 2 sin(|θ|/2)/|θ|; the 1/2 is in _XI_BILIN_T
+    q = Z[QUAT]
     # q ⊗ [c, u] = c q + Ξ(q) u: linear in q, so the quaternion part of the sigma-point cloud is
     # propagated exactly (no per-point renormalisation, which would shrink the attitude spread by
     # ~(γσ)^2/3 per step); |q_i| is preserved, only the mean is renormalised (``state_mean``).
-    q_new = np.cos(half)[:, None] * q + (q[:, :, None] * (theta * k[:, None])[:, None, :]).reshape(n, 12) @ _XI_BILIN
-    n2 = np.einsum("ij,ij->i", q, q)[:, None]  # |q_i|^2: the rotation below uses q_i / |q_i|
+    q_new = np.cos(half) * q + _XI_BILIN_T @ (q[:, None, :] * (theta * k)[None, :, :]).reshape(12, n)
+    n2 = _ONES4 @ (q * q)  # |q_i|^2: the rotation below uses q_i / |q_i|
     if accel_scale:
-        a_bar = acc_body_mps2 * (1.0 + X[:, ACC_W]) - X[:, ACC_B]  # AS variant of eq. (10)
+        a_bar = acc_body_mps2[:, None] * (1.0 + Z[ACC_W]) - Z[ACC_B]  # AS variant of eq. (10)
     else:
-        a_bar = acc_body_mps2 - X @ (_SEL_AB_AW if awnb else _SEL_AB)  # Lau et al. eq. (10)
+        a_bar = acc_body_mps2[:, None] - (_SEL_AB_AW_T if awnb else _SEL_AB_T) @ Z  # Lau et al. eq. (10)
     if W is not None:
-        a_bar = a_bar - W[:, NOISE_ACC]  # n_b
-    a_mid = a_bar + (theta[:, :, None] * a_bar[:, None, :]).reshape(n, 9) @ _CROSS_BILIN
+        a_bar -= WT[NOISE_ACC]  # n_b
+    a_mid = a_bar + _CROSS_BILIN_T @ (theta[:, None, :] * a_bar[None, :, :]).reshape(9, n)
     # C_b^n(q) a_mid, eq. (14) as a trilinear form in (q, q, a)
-    acc_ned = ((q[:, :, None] * q[:, None, :]).reshape(n, 16, 1) * a_mid[:, None, :]).reshape(n, 48) @ _ROT_TRILIN
+    acc_ned = _ROT_TRILIN_T @ ((q[:, None, :] * q[None, :, :]).reshape(16, 1, n) * a_mid[None, :, :]).reshape(48, n)
     acc_ned /= n2
-    acc_ned += grav_ned_mps2  # Lau et al. eq. (13)
+    acc_ned += grav_ned_mps2[:, None]  # Lau et al. eq. (13)
     if acc_corr_ned_mps2 is not None:
-        acc_ned += acc_corr_ned_mps2
-    out = X.copy()  # eqs. (8), (11), (19): biases carried over
-    v = X[:, VEL]
-    v_new = v + acc_ned * dt_s
-    out[:, VEL] = v_new
-    out[:, POS] += (v + v_new) * (0.5 * dt_s)
-    out[:, QUAT] = q_new
-    if W is not None:
-        out[:, ACC_B] += W[:, NOISE_ACC_B]
-        out[:, ACC_W] += W[:, NOISE_ACC_W]
-        out[:, GYR_B] += W[:, NOISE_GYR_B]
+        acc_ned += acc_corr_ned_mps2[:, None]
+    dv = acc_ned * dt_s
+    Z[POS] += (Z[VEL] + 0.5 * dv) * dt_s  # trapezoid: p + 0.5 (v + v+) dt
+    Z[VEL] += dv
+    Z[QUAT] = q_new
+    if W is not None:  # eqs. (9), (11), (20): bias increments (otherwise carried over unchanged)
+        Z[ACC_B] += WT[NOISE_ACC_B]
+        Z[ACC_W] += WT[NOISE_ACC_W]
+        Z[GYR_B] += WT[NOISE_GYR_B]
+    out: FloatArray = Z.T
     return out
 
 
@@ -301,3 +304,11 @@ _SEL_AB[ACC_B] = np.eye(3)
 _SEL_AB_AW = _SEL_AB.copy()
 _SEL_AB_AW[ACC_W] = np.eye(3)
 _XI_BILIN, _CROSS_BILIN, _ROT_TRILIN, _LEVER_TENSOR = _build_tensors()
+# transposed forms for the column-major hot path of ``propagate``
+_XI_BILIN_T = np.ascontiguousarray(0.5 * _XI_BILIN.T)
+_CROSS_BILIN_T = np.ascontiguousarray(_CROSS_BILIN.T)
+_ROT_TRILIN_T = np.ascontiguousarray(_ROT_TRILIN.T)
+_SEL_AB_T = np.ascontiguousarray(_SEL_AB.T)
+_SEL_AB_AW_T = np.ascontiguousarray(_SEL_AB_AW.T)
+_QUARTER3 = np.full((1, 3), 0.25)
+_ONES4 = np.ones((1, 4))

@@ -22,6 +22,7 @@ from dataclasses import dataclass
 from typing import cast
 
 import numpy as np
+from scipy.linalg.lapack import dpotrf as _dpotrf
 
 from estimator.types import FloatArray
 
@@ -59,10 +60,11 @@ class FilterFault(RuntimeError):
 
 def cholesky_lower(a: FloatArray, where: str) -> FloatArray:
     """Lower Cholesky factor of ``a`` or :class:`FilterFault` (never NaN)."""
-    try:
-        c = np.linalg.cholesky(a)
-    except np.linalg.LinAlgError as exc:
-        raise FilterFault(where, "covariance not positive definite") from exc
+    # LAPACK dpotrf directly (numpy.linalg.cholesky's wrapper costs more than the 19x19 factorisation).
+    # ``a`` is symmetric, so its transpose (a Fortran-ordered view, no copy) is the same matrix.
+    c, info = _dpotrf(a.T, lower=1, clean=1)
+    if info != 0:
+        raise FilterFault(where, "covariance not positive definite" if info > 0 else "bad covariance")
     if not math.isfinite(float(c[-1, -1])):  # NaN input propagates to the last pivot
         raise FilterFault(where, "non-finite covariance")
     return cast(FloatArray, c)
@@ -71,7 +73,7 @@ def cholesky_lower(a: FloatArray, where: str) -> FloatArray:
 class SigmaPoints:
     """Scaled sigma points of van der Merwe: ``lambda = alpha^2 (n + kappa) - n``."""
 
-    __slots__ = ("Wc", "Wm", "alpha", "beta", "gamma", "kappa", "lam", "n")
+    __slots__ = ("Wc", "Wm", "alpha", "beta", "gamma", "kappa", "lam", "n", "sqrt_Wc")
 
     def __init__(self, n: int, alpha: float = 1.0, beta: float = 2.0, kappa: float = 0.0) -> None:
         if n < 1:
@@ -89,6 +91,9 @@ class SigmaPoints:
         wc[0] = lam / (n + lam) + (1.0 - alpha * alpha + beta)
         self.Wm: FloatArray = wm
         self.Wc: FloatArray = wc
+        # with every Wc >= 0 (alpha = 1, beta >= 0) the covariance is A^T A with A = sqrt(Wc) dX:
+        # one BLAS syrk, exactly symmetric, no separate symmetrisation needed
+        self.sqrt_Wc: FloatArray | None = np.sqrt(wc)[:, None] if (wc >= 0.0).all() else None
 
     @property
     def num_points(self) -> int:
@@ -106,16 +111,6 @@ class SigmaPoints:
         return X
 
 
-def _default_mean(X: FloatArray, Wm: FloatArray) -> FloatArray:
-    out: FloatArray = Wm @ X
-    return out
-
-
-def _default_residual(A: FloatArray, b: FloatArray) -> FloatArray:
-    out: FloatArray = A - b
-    return out
-
-
 def unscented_transform(
     Y: FloatArray,
     Wm: FloatArray,
@@ -123,11 +118,22 @@ def unscented_transform(
     noise_cov: FloatArray | None = None,
     mean_fn: MeanFn | None = None,
     residual_fn: ResidualFn | None = None,
+    sqrt_wc: FloatArray | None = None,
 ) -> tuple[FloatArray, FloatArray]:
-    """Weighted mean and covariance of transformed sigma points ``Y`` (rows), plus additive noise."""
-    y = (mean_fn or _default_mean)(Y, Wm)
-    dY = (residual_fn or _default_residual)(Y, y)
-    cov: FloatArray = (dY.T * Wc) @ dY
+    """Weighted mean and covariance of transformed sigma points ``Y`` (rows), plus additive noise.
+
+    ``sqrt_wc`` (``(2n+1, 1)``, when every Wc >= 0) selects the exactly symmetric ``A^T A`` form.
+    ``noise_cov`` must be symmetric.
+    """
+    y = Wm @ Y if mean_fn is None else mean_fn(Y, Wm)
+    dY = Y - y if residual_fn is None else residual_fn(Y, y)
+    if sqrt_wc is not None:
+        A = dY * sqrt_wc
+        cov: FloatArray = A.T @ A  # syrk: symmetric to the last bit
+        if noise_cov is not None:
+            cov += noise_cov
+        return y, cov
+    cov = (dY.T * Wc) @ dY
     if noise_cov is not None:
         cov = cov + noise_cov
     cov = 0.5 * (cov + cov.T)
@@ -151,7 +157,7 @@ def predict_additive(
 ) -> tuple[FloatArray, FloatArray]:
     """Additive-noise time update: ``x- = sum Wm f(X)``, ``P- = sum Wc dX dX^T + Q``."""
     X = sp.points(x, P, "predict")
-    x_new, P_new = unscented_transform(fx(X), sp.Wm, sp.Wc, Q, mean_fn, residual_fn)
+    x_new, P_new = unscented_transform(fx(X), sp.Wm, sp.Wc, Q, mean_fn, residual_fn, sp.sqrt_Wc)
     _check_finite(x_new, P_new, "predict")
     return x_new, P_new
 
@@ -178,7 +184,9 @@ def predict_augmented(
     Pa[:n, :n] = P
     Pa[n:, n:] = Qn
     Xa = sp.points(xa, Pa, "predict")
-    x_new, P_new = unscented_transform(fx(Xa[:, :n], Xa[:, n:]), sp.Wm, sp.Wc, Q_add, mean_fn, residual_fn)
+    x_new, P_new = unscented_transform(
+        fx(Xa[:, :n], Xa[:, n:]), sp.Wm, sp.Wc, Q_add, mean_fn, residual_fn, sp.sqrt_Wc
+    )
     _check_finite(x_new, P_new, "predict")
     return x_new, P_new
 
@@ -286,5 +294,5 @@ def update_augmented(
 
 def _check_finite(x: FloatArray, P: FloatArray, where: str) -> None:
     # one reduction each: any NaN/inf element makes the sum non-finite
-    if not math.isfinite(float(x.sum()) + float(P.sum())):
+    if not math.isfinite(float(x @ x) + float(P.sum())):
         raise FilterFault(where, "non-finite state or covariance")

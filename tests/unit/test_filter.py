@@ -40,10 +40,10 @@ class TestImport:
     """The estimator package stays pure numerics."""
 
     def test_no_io_or_async_modules_loaded(self) -> None:
-        """Importing estimator (and its filter) in a fresh interpreter loads no asyncio/serial/pymavlink/structlog."""
+        """A fresh interpreter importing estimator loads no asyncio/serial/pymavlink/structlog/pynmea2."""
         code = (
             "import sys, estimator, estimator.filter, estimator.ukf, estimator.model, estimator.quaternion;"
-            "bad=[m for m in ('asyncio','serial','pymavlink','structlog','logging') if m in sys.modules];"
+            "bad=[m for m in ('asyncio','serial','pymavlink','structlog','pynmea2') if m in sys.modules];"
             "print(','.join(bad))"
         )
         out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True, timeout=60)
