@@ -97,3 +97,16 @@ class TestJammingEpisode:
     def test_estimate_times_increase(self, replay: ReplayResult) -> None:
         """Estimate stamps strictly increase: no stale or repeated estimate is ever sent."""
         assert np.all(np.diff(replay.estimates.t_us) > 0)
+
+
+def test_online_and_offline_give_the_same_estimates(replay: ReplayResult) -> None:
+    """The same input through the running service and through its core offline: the same estimates."""
+    from sitl.offline import run_offline
+
+    # GIVEN the online run above WHEN the same input is fed offline THEN every estimate matches
+    off = run_offline(replay.inp)
+    on_t, off_t = replay.estimates.t_us, off.estimates.t_us
+    assert len(replay.received) > 0 and len(on_t) == len(off_t)
+    assert np.array_equal(on_t, off_t)
+    np.testing.assert_allclose(replay.estimates.pos_ned_m, off.estimates.pos_ned_m, rtol=0, atol=1e-4)
+    assert np.array_equal(replay.estimates.reset_counter, off.estimates.reset_counter)
