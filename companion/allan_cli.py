@@ -87,6 +87,29 @@ def _config_key_for(keys: dict[str, Any], prefix: str, unit: str) -> str | None:
     return None
 
 
+# a still IMU: log171 on the ground shows 0.0005 rad/s and 0.01 m/s^2; handling it shows 0.03-0.3 rad/s
+STILL_GYRO_STD_RADPS = 0.01
+STILL_ACC_NORM_STD_MPS2 = 0.1
+
+
+def static_warnings(acc: FloatArray, gyro: FloatArray) -> list[str]:
+    """Reasons to think the recording is not static (the Allan analysis would measure motion)."""
+    out = []
+    if np.isfinite(gyro).all() and len(gyro) > 1:
+        g = float(np.max(np.std(gyro, axis=0)))
+        if g > STILL_GYRO_STD_RADPS:
+            out.append(
+                f"gyro std {g:.3g} rad/s > {STILL_GYRO_STD_RADPS} rad/s: the vehicle seems to move; use --window"
+            )
+    if np.isfinite(acc).all() and len(acc) > 1:
+        a = float(np.std(np.linalg.norm(acc, axis=1)))
+        if a > STILL_ACC_NORM_STD_MPS2:
+            out.append(
+                f"specific-force norm std {a:.3g} m/s^2 > {STILL_ACC_NORM_STD_MPS2}: not static (or strong vibration)"
+            )
+    return out
+
+
 def config_snippet(results: list[Any], rate_hz: float) -> str:
     """TOML of the filter's noise settings (the worst axis of each sensor), checked by companion.config."""
     import tomllib
@@ -165,6 +188,8 @@ def run(args: argparse.Namespace) -> int:
     if dt_ms.max() > 1.2 * np.median(dt_ms):
         note += f"; interval jitter {dt_ms.min():.1f}-{dt_ms.max():.1f} ms, taken as evenly spaced at the mean rate"
     print(note, file=sys.stderr)
+    for warning in static_warnings(acc, gyro):
+        print(f"warning: {warning}", file=sys.stderr)
     use_acc: FloatArray | None = acc if "acc" in wanted and np.isfinite(acc).all() else None
     use_gyro: FloatArray | None = gyro if "gyro" in wanted and np.isfinite(gyro).all() else None
     if use_acc is None and use_gyro is None:

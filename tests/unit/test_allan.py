@@ -206,3 +206,18 @@ def _parse(argv: list[str]) -> argparse.Namespace:
     p = argparse.ArgumentParser()
     allan_cli.add_arguments(p)
     return p.parse_args(argv)
+
+
+class TestStaticCheck:
+    """The command warns when the recording does not look static."""
+
+    def test_warns_on_motion_only(self) -> None:
+        """Still noise: no warning; a turning, shaken IMU: both warnings."""
+        rng = np.random.default_rng(9)
+        acc = rng.normal(0, 0.01, (1000, 3)) + [0.0, 0.0, -9.8]
+        gyro = rng.normal(0, 5e-4, (1000, 3))
+        assert allan_cli.static_warnings(acc, gyro) == []
+        moving = allan_cli.static_warnings(
+            acc + rng.normal(0, 1.0, (1000, 3)), gyro + np.sin(np.arange(1000) / 50)[:, None]
+        )
+        assert len(moving) == 2 and "gyro" in moving[0]
