@@ -214,7 +214,7 @@ class TestStaticCheck:
     def test_warns_on_motion_only(self) -> None:
         """Still noise: no warning; a turning, shaken IMU: both warnings."""
         rng = np.random.default_rng(9)
-        acc = rng.normal(0, 0.01, (1000, 3)) + [0.0, 0.0, -9.8]
+        acc = rng.normal(0, 0.01, (1000, 3)) + np.array([0.0, 0.0, -9.8])
         gyro = rng.normal(0, 5e-4, (1000, 3))
         assert allan_cli.static_warnings(acc, gyro) == []
         moving = allan_cli.static_warnings(
