@@ -29,6 +29,7 @@ class TestModel:
         rng = np.random.default_rng(2)
         X = rng.standard_normal((500, 6)) * np.r_[np.radians([0.1] * 3), [0.01] * 3]
         att = np.radians([10.0, -5.0, 120.0])
+
         def gap(scale: float) -> float:
             lin = sens.position_error(scale * X, 15.0, att)
             exact = sens.position_error(scale * X, 15.0, att, exact=True)
