@@ -162,39 +162,15 @@ class NavFilter:
     """The navigation UKF. One instance per vehicle; not thread-safe; no clock, no I/O."""
 
     def __init__(self, config: FilterConfig | None = None) -> None:
-        cfg = config if config is not None else FilterConfig()
-        self._validate_config(cfg)
-        self.config = cfg
         n = M.N_STATE
-        self._sp = SigmaPoints(n, cfg.ukf_alpha, cfg.ukf_beta, cfg.ukf_kappa)
-        # augmented form: only noise terms with non-zero variance enter the sigma points (a zero
-        # variance, e.g. the paper's literal a_w of eq. (11), would make the augmented P singular)
-        nz = [cfg.acc_noise_density, cfg.gyro_noise_density, cfg.acc_bias_rw, cfg.awnb_rw, cfg.gyro_bias_rw]
-        self._noise_idx = np.array([3 * i + k for i, v in enumerate(nz) if v > 0.0 for k in range(3)])
-        self._sp_aug_pred = SigmaPoints(n + len(self._noise_idx), cfg.ukf_alpha, cfg.ukf_beta, cfg.ukf_kappa)
-        self._sp_aug_upd: dict[int, SigmaPoints] = {}
-        lat = cfg.origin_lat_rad
-        if math.isfinite(cfg.gravity_mps2):
-            g = cfg.gravity_mps2
-        elif math.isfinite(lat):
-            g = gravity_mps2(lat)
-        else:
-            g = STANDARD_GRAVITY_MPS2
-        self._grav = np.array([0.0, 0.0, g])
-        if math.isfinite(lat):
-            self._w_ie_ned = np.array(
-                [EARTH_RATE_RADPS * math.cos(lat), 0.0, -EARTH_RATE_RADPS * math.sin(lat)]
-            )  # Lau et al. eq. (18)
-        else:
-            self._w_ie_ned = np.zeros(3)
-        self._lever = np.asarray(cfg.lever_arm_body_m, dtype=np.float64).reshape(3)
+        self._q_dt = -1.0
+        self.config = config if config is not None else FilterConfig()  # derived tables: the setter
         self._x = np.zeros(n)
         self._x[6] = 1.0
         self._P = np.eye(n)
         self._t_us = 0
         self._initialized = False
         self._gyro_raw = np.zeros(3)
-        self._q_dt = -1.0
         self._Q_base = np.zeros((n, n))
         self._Q_base_att = np.zeros((n, n))
         self._q_att = 0.0
@@ -212,8 +188,45 @@ class NavFilter:
         self.last_rejection = ""
 
     # ------------------------------------------------------------------ configuration / life cycle
+    @property
+    def config(self) -> FilterConfig:
+        """The configuration; assigning a new one (validated) keeps the state and rebuilds the tables."""
+        return self._cfg
+
+    @config.setter
+    def config(self, cfg: FilterConfig) -> None:
+        self._validate_config(cfg)
+        n = M.N_STATE
+        sp = SigmaPoints(n, cfg.ukf_alpha, cfg.ukf_beta, cfg.ukf_kappa)
+        # augmented form: only noise terms with non-zero variance enter the sigma points (a zero
+        # variance, e.g. the paper's literal a_w of eq. (11), would make the augmented P singular)
+        nz = [cfg.acc_noise_density, cfg.gyro_noise_density, cfg.acc_bias_rw, cfg.awnb_rw, cfg.gyro_bias_rw]
+        noise_idx = np.array([3 * i + k for i, v in enumerate(nz) if v > 0.0 for k in range(3)], dtype=np.intp)
+        lat = cfg.origin_lat_rad
+        if math.isfinite(cfg.gravity_mps2):
+            g = cfg.gravity_mps2
+        elif math.isfinite(lat):
+            g = gravity_mps2(lat)
+        else:
+            g = STANDARD_GRAVITY_MPS2
+        self._cfg = cfg
+        self._sp = sp
+        self._noise_idx = noise_idx
+        self._sp_aug_pred = SigmaPoints(n + len(noise_idx), cfg.ukf_alpha, cfg.ukf_beta, cfg.ukf_kappa)
+        self._sp_aug_upd: dict[int, SigmaPoints] = {}
+        self._grav = np.array([0.0, 0.0, g])
+        if math.isfinite(lat):
+            self._w_ie_ned = np.array(
+                [EARTH_RATE_RADPS * math.cos(lat), 0.0, -EARTH_RATE_RADPS * math.sin(lat)]
+            )  # Lau et al. eq. (18)
+        else:
+            self._w_ie_ned = np.zeros(3)
+        self._lever = np.asarray(cfg.lever_arm_body_m, dtype=np.float64).reshape(3)
+        self._q_dt = -1.0  # noise tables rebuilt at the next predict
+
     @staticmethod
     def _validate_config(cfg: FilterConfig) -> None:
+        """ValueError naming the first invalid field (the service validates a new config with it)."""
         positive = [
             "acc_noise_density", "gyro_noise_density", "init_pos_sigma_m", "init_vel_sigma_mps",
             "init_att_sigma_rad", "init_acc_bias_sigma_mps2", "init_awnb_sigma",

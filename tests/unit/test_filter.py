@@ -349,3 +349,19 @@ class TestAugmentedEqualsAdditiveOnLinearParts:
             f.update_gnss(_fix(f.t_us))
         np.testing.assert_allclose(fa.x[M.POS], fd.x[M.POS], atol=1e-3)
         np.testing.assert_allclose(np.diag(fa.P)[:6], np.diag(fd.P)[:6], rtol=0.05)
+
+
+class TestConfigSwap:
+    """Assigning a new config keeps the state and applies the new tables."""
+
+    def test_swap_keeps_state_and_applies_lever_arm(self) -> None:
+        """After f.config = new (lever arm 1 m forward) the predicted antenna position moves 1 m north."""
+        f = _filter()
+        x = f.x
+        f.config = dataclasses.replace(f.config, lever_arm_body_m=(1.0, 0.0, 0.0))
+        np.testing.assert_array_equal(f.x, x)
+        r = f.update_gnss(_fix(f.t_us, pos=(0.0, 0.0, 0.0), vel=None), dry_run=True)
+        assert r[1].innovation[0] == pytest.approx(-1.0, abs=0.05)
+        with pytest.raises(ValueError):
+            f.config = dataclasses.replace(f.config, max_dt_s=0.0)
+        assert f.config.lever_arm_body_m == (1.0, 0.0, 0.0)
