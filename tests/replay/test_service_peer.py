@@ -222,7 +222,9 @@ async def start_service(
 ) -> tuple[Service, NullLog]:
     """The real service in-process on loopback ports chosen by the OS (udpin:127.0.0.1:0)."""
     extra = list(sets or [])
-    overrides: dict[str, object] = {"link.autopilot": "udpin:127.0.0.1:0", "recorder.enabled": False}
+    overrides: dict[str, object] = {"recorder.enabled": False}
+    if not any(x.startswith("link.autopilot=") for x in extra):
+        overrides["link.autopilot"] = "udpin:127.0.0.1:0"
     if gcs:
         overrides["link.gcs"] = "udpin:127.0.0.1:0"
     cfg = build_config(None, overrides, extra)
