@@ -269,18 +269,19 @@ class MtiSource(SensorSource):
             self.generation = "legacy"
             dev_s = self._pc(m.sample_counter) / self.imu_hz if m.sample_counter is not None else None
             sw = None
-        t_us = self.mapper.map(dev_s, arrival_us, 10.0 * m.nbytes / self.baud)  # transmission time of the frame
+        t_us = self.mapper.map(dev_s, arrival_us, 10.0 * m.nbytes / self.baud)  # minus the frame's transmission
         dev_us = round(dev_s * 1e6) if dev_s is not None else -1
         pc = m.packet_counter if isinstance(m, xbus.MtData2) else m.sample_counter
         pc = -1 if pc is None else pc
         if sw is not None and sw & xbus.STATUS_CLIP_MASK:
             self.source_counters["clipped"] += 1
-        if m.acc_mps2 is not None and m.gyro_radps is not None:
-            acc = xbus.to_frd(m.acc_mps2, m.coord)
-            gyro = xbus.to_frd(m.gyro_radps, m.coord)
-            if all(map(math.isfinite, acc + gyro)):
-                self.source_counters["imu_samples"] += 1
-                self.emit(DeviceImuSample(t_us, np.array(acc), np.array(gyro), device_time_us=dev_us,
+        counters = self.source_counters
+        acc_dev, gyro_dev = m.acc_mps2, m.gyro_radps
+        # NaN/inf propagate through the sum
+        if acc_dev is not None and gyro_dev is not None and math.isfinite(sum(acc_dev) + sum(gyro_dev)):
+                counters["imu_samples"] += 1
+                self.emit(DeviceImuSample(t_us, np.array(xbus.to_frd(acc_dev, m.coord)),
+                                          np.array(xbus.to_frd(gyro_dev, m.coord)), device_time_us=dev_us,
                                           arrival_us=arrival_us, packet_counter=pc))  # fmt: skip
         q_dev: xbus.Quat | None = m.quaternion_wxyz
         if q_dev is None and m.euler_deg is not None:
@@ -292,8 +293,8 @@ class MtiSource(SensorSource):
                 self.source_counters["attitude_invalid"] += 1
                 return
             q = xbus.q_ned_from_frd(q_dev, m.coord)
-            if all(map(math.isfinite, q)):
-                self.source_counters["attitude_samples"] += 1
+            if math.isfinite(q[0]):  # _canon returns all-NaN for a degenerate quaternion
+                counters["attitude_samples"] += 1
                 self.emit(DeviceAttitudeSample(t_us, np.array(q), device_time_us=dev_us, arrival_us=arrival_us,
                                                packet_counter=pc))  # fmt: skip
 

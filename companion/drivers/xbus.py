@@ -419,6 +419,109 @@ def decode_mtdata2(payload: bytes | memoryview, nbytes: int = 0) -> MtData2 | No
                    COORD_NAMES[coord], tuple(unknown), nbytes)  # fmt: skip
 
 
+# --- MTData2 fast path ------------------------------------------------------------------------------
+# A configured MTi sends the same packet layout in every frame. The first frame of a layout is decoded
+# by ``decode_mtdata2`` and compiled into one struct covering the whole payload (packet headers
+# included); later frames of the same length and first header are unpacked in one call, and the
+# unpacked headers are compared with the compiled ones, so a different layout of equal length falls
+# back to the general decoder. Fixed-point formats always take the general decoder.
+
+_SLOT = {XDI_PACKET_COUNTER: 0, XDI_SAMPLE_TIME_FINE: 1, XDI_SAMPLE_TIME_COARSE: 2, XDI_QUATERNION: 3,
+         XDI_EULER_ANGLES: 4, XDI_ACCELERATION: 5, XDI_FREE_ACCELERATION: 6, XDI_RATE_OF_TURN: 7,
+         XDI_MAGNETIC_FIELD: 8, XDI_TEMPERATURE: 9, XDI_STATUS_WORD: 10}  # fmt: skip
+_INT_FMT = {XDI_PACKET_COUNTER: "H", XDI_SAMPLE_TIME_FINE: "I", XDI_SAMPLE_TIME_COARSE: "I", XDI_STATUS_WORD: "I"}
+_COUNT = {XDI_QUATERNION: 4, XDI_EULER_ANGLES: 3, XDI_ACCELERATION: 3, XDI_FREE_ACCELERATION: 3,
+          XDI_RATE_OF_TURN: 3, XDI_MAGNETIC_FIELD: 3, XDI_TEMPERATURE: 1}  # fmt: skip
+
+
+class _Layout:
+    __slots__ = ("coord", "fields", "hdr_get", "hdr_vals", "st", "unknown")
+
+    def __init__(self, st: struct.Struct, hdr_idx: list[int], hdr_vals: tuple[int, ...],
+                 fields: list[tuple[int, int, int]], coord: str, unknown: tuple[int, ...]) -> None:  # fmt: skip
+        import operator
+
+        self.st = st
+        self.hdr_get = operator.itemgetter(*hdr_idx)
+        self.hdr_vals = hdr_vals if len(hdr_idx) > 1 else hdr_vals[0]
+        self.fields = fields
+        self.coord = coord
+        self.unknown = unknown
+
+    def decode(self, payload: bytes, nbytes: int) -> MtData2 | None:
+        v = self.st.unpack(payload)
+        if self.hdr_get(v) != self.hdr_vals:
+            return None
+        args: list[object] = [None] * 11
+        for slot, a, b in self.fields:
+            args[slot] = v[a] if b == a + 1 and slot in (0, 1, 2, 9, 10) else v[a:b]
+        return MtData2(*args, self.coord, self.unknown, nbytes)  # type: ignore[arg-type, call-arg]
+
+
+def _compile_layout(payload: bytes) -> _Layout | None:
+    fmt = [">"]
+    hdr_idx: list[int] = []
+    hdr_vals: list[int] = []
+    fields: list[tuple[int, int, int]] = []
+    unknown: list[int] = []
+    coord = COORD_ENU
+    i = k = 0
+    n = len(payload)
+    while i < n:
+        if i + 3 > n:
+            return None
+        xdi = (payload[i] << 8) | payload[i + 1]
+        size = payload[i + 2]
+        kind, prec = xdi & 0xFFF0, xdi & 0x3
+        fmt.append("HB")
+        hdr_idx += [k, k + 1]
+        hdr_vals += [xdi, size]
+        k += 2
+        if kind in _INT_FMT:
+            f = _INT_FMT[kind]
+            if size != struct.calcsize(">" + f):
+                return None
+            fmt.append(f)
+            fields.append((_SLOT[kind], k, k + 1))
+            k += 1
+        elif kind in _COUNT:
+            cnt = _COUNT[kind]
+            if prec not in (PRECISION_FLOAT32, PRECISION_FLOAT64) or size != cnt * _PRECISION_SIZE[prec]:
+                return None
+            fmt.append(f"{cnt}{'f' if prec == PRECISION_FLOAT32 else 'd'}")
+            fields.append((_SLOT[kind], k, k + cnt))
+            k += cnt
+            if kind in (XDI_QUATERNION, XDI_EULER_ANGLES):
+                coord = xdi & 0xC
+        elif kind == XDI_STATUS_BYTE:
+            return None
+        else:
+            fmt.append(f"{size}x")
+            unknown.append(xdi)
+        i += 3 + size
+    if i != n or not fields:
+        return None
+    return _Layout(struct.Struct("".join(fmt)), hdr_idx, tuple(hdr_vals), fields, COORD_NAMES[coord], tuple(unknown))
+
+
+_LAYOUTS: dict[tuple[int, bytes], _Layout | None] = {}
+
+
+def decode_mtdata2_fast(payload: bytes, nbytes: int = 0) -> MtData2 | None:
+    """``decode_mtdata2`` with the compiled-layout fast path (same results)."""
+    key = (len(payload), payload[:3])
+    lay = _LAYOUTS.get(key, False)
+    if lay is False:
+        if len(_LAYOUTS) > 256:
+            _LAYOUTS.clear()
+        lay = _LAYOUTS[key] = _compile_layout(payload)
+    if lay is not None:
+        m = lay.decode(payload, nbytes)  # type: ignore[union-attr]
+        if m is not None:
+            return m
+    return decode_mtdata2(payload, nbytes)
+
+
 def decode_mtdata(payload: bytes | memoryview, mode: int, settings: int, nbytes: int = 0) -> MtData | None:
     """Decode a legacy MTData payload for ``mode``/``settings``; None if the length does not match."""
     if len(payload) != legacy_payload_length(mode, settings):
@@ -565,7 +668,7 @@ class XbusParser:
     def _decode(self, bid: int, mid: int, payload: bytes, nbytes: int) -> XbusMessage | None:
         c = self.counters
         if mid == MID_MTDATA2:
-            m2 = decode_mtdata2(payload, nbytes)
+            m2 = decode_mtdata2_fast(payload, nbytes)
             if m2 is None:
                 c["bad_payloads"] += 1
                 return None
@@ -636,7 +739,9 @@ def q_ned_from_frd(q_dev: Quat, coord: str) -> Quat:
         return _canon(q_dev)
     if coord == "nwu":  # q_nwu_from_flu
         return _canon(quat_mul(quat_mul(Q_NED_FROM_NWU, q_dev), Q_FLU_FROM_FRD))
-    return _canon(quat_mul(quat_mul(Q_NED_FROM_ENU, q_dev), Q_FLU_FROM_FRD))  # q_enu_from_flu
+    # q_enu_from_flu: Q_NED_FROM_ENU * q * Q_FLU_FROM_FRD, multiplied out (the hot path at 2 kHz)
+    w, x, y, z = q_dev
+    return _canon((_S * (w + z), _S * (x + y), _S * (x - y), _S * (w - z)))
 
 
 def q_enu_from_flu(q_ned_from_body: Quat) -> Quat:

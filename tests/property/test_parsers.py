@@ -162,6 +162,30 @@ class TestRecovery:
         assert all(any(x == w for x in it) for w in want)
 
 
+_packet = st.one_of(
+    st.builds(lambda v: struct.pack(">HBH", 0x1020, 2, v), st.integers(0, 65535)),
+    st.builds(lambda v: struct.pack(">HBI", 0x1060, 4, v), st.integers(0, 2**32 - 1)),
+    st.builds(lambda c, q: struct.pack(">HB4f", 0x2010 | c, 16, *q), st.sampled_from([0, 4, 8]),
+              st.tuples(*[st.floats(-1, 1, width=32)] * 4)),
+    st.builds(lambda q: struct.pack(">HB4d", 0x2013, 32, *q), st.tuples(*[st.floats(-1, 1)] * 4)),
+    st.builds(lambda x, v: struct.pack(">HB3f", x, 12, *v), st.sampled_from([0x4020, 0x4030, 0x8020, 0xC020, 0x2030]),
+              st.tuples(*[st.floats(-100, 100, width=32)] * 3)),
+    st.builds(lambda v: struct.pack(">HB3i", 0x4021, 12, *v), st.tuples(*[st.integers(-2**31, 2**31 - 1)] * 3)),
+    st.builds(lambda v: struct.pack(">HBI", 0xE020, 4, v), st.integers(0, 2**32 - 1)),
+    st.builds(lambda b: struct.pack(">HB", 0x7777, len(b)) + b, st.binary(max_size=20)),
+)  # fmt: skip
+
+
+class TestMtData2FastPath:
+    """The compiled-layout fast path decodes exactly as the general decoder."""
+
+    @SETTINGS
+    @given(st.lists(_packet, min_size=1, max_size=8), st.lists(_packet, min_size=1, max_size=8))
+    def test_same_as_general(self, a: list[bytes], b: list[bytes]) -> None:
+        for payload in (b"".join(a), b"".join(b), b"".join(a)):  # compile, other layout, reuse
+            assert xbus.decode_mtdata2_fast(payload) == xbus.decode_mtdata2(payload)
+
+
 def test_header_struct_size() -> None:
     """The long header is 28 bytes (a sanity check the strategies rely on)."""
     assert struct.calcsize("<3sBHBBHHBBHIIHH") == 28 and _header.message_id == 42
