@@ -89,14 +89,27 @@ class TestNoiseAndBias:
         """Overlapping Allan deviation (allantools): N/sqrt(tau) at short tau, K sqrt(tau/3) at long tau."""
         allantools = pytest.importorskip("allantools")
         cfg = dataclasses.replace(SILENT, acc_noise_density_mps2_rthz=0.002, acc_bias_rw_mps2_rts=2.0e-4)
-        _, acc_err, _ = _run(cfg, 3600.0, seed=5)
-        taus = np.array([0.1, 1.0, 300.0])
+        _, acc_err, _ = _run(cfg, 1200.0, seed=5)
+        taus = np.array([0.1, 1.0, 100.0])
         got = np.array([
             allantools.oadev(acc_err[:, ax], rate=100.0, data_type="freq", taus=taus)[1] for ax in range(3)
         ]).mean(axis=0)
         expected = np.sqrt((0.002 / np.sqrt(taus)) ** 2 + (2.0e-4 * np.sqrt(taus / 3.0)) ** 2)
         np.testing.assert_allclose(got[:2], expected[:2], rtol=0.1)
-        assert got[2] == pytest.approx(expected[2], rel=0.5)  # few independent samples at 300 s
+        assert got[2] == pytest.approx(expected[2], rel=0.4)  # few independent samples at 100 s
+
+    @pytest.mark.slow
+    def test_project_allan_tool_recovers_configured_coefficients(self) -> None:
+        """companion.allan's overlapping ADEV + noise fit returns the simulator's N and K on every channel."""
+        allan = pytest.importorskip("companion.allan", reason="companion/allan.py (issue 8) not present")
+        cfg = dataclasses.replace(SILENT, acc_noise_density_mps2_rthz=0.002, acc_bias_rw_mps2_rts=2.0e-4,
+                                  gyro_noise_density_radps_rthz=8.7e-4, gyro_bias_rw_radps_rts=1.0e-5)
+        _, acc_err, gyro = _run(cfg, 3600.0, seed=11)
+        results = allan.analyse_channels(acc_err, gyro, 100.0)
+        for r in results:
+            n_cfg, k_cfg = (0.002, 2.0e-4) if r.name.startswith("acc") else (8.7e-4, 1.0e-5)
+            assert r.fit.N == pytest.approx(n_cfg, rel=0.05), r.name
+            assert r.fit.K == pytest.approx(k_cfg, rel=0.5), r.name
 
 
 class TestVibration:
