@@ -108,8 +108,8 @@ class TestNoiseAndBias:
         results = allan.analyse_channels(acc_err, gyro, 100.0)
         for r in results:
             n_cfg, k_cfg = (0.002, 2.0e-4) if r.name.startswith("acc") else (8.7e-4, 1.0e-5)
-            assert r.fit.N == pytest.approx(n_cfg, rel=0.05), r.name
-            assert r.fit.K == pytest.approx(k_cfg, rel=0.5), r.name
+            assert abs(r.fit.N / n_cfg - 1.0) < 0.05, (r.name, r.fit.N)
+            assert abs(r.fit.K / k_cfg - 1.0) < 0.5, (r.name, r.fit.K)
 
 
 class TestVibration:
