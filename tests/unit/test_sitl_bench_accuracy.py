@@ -121,7 +121,7 @@ class TestTable:
 
     def test_aggregate_improvement_and_markdown(self) -> None:
         """Seeds are averaged, the improvement is relative to the benchmark, and the table prints it."""
-        agg = aggregate(self._results())  # type: ignore[arg-type]
+        agg = aggregate(self._results())
         assert agg["s"]["benchmark [12]"]["rms"] == (4.5, 0.5)
         assert improvement(agg["s"], "PPS") == pytest.approx(100.0 * 1.0 / 4.5)
         text = markdown(agg, 2, {"s": [(60.0, 75.0)]})
