@@ -54,6 +54,7 @@ class ReplayInput:
     reference: Reference
     outages: list[tuple[int, int]]
     gnss_input_ned_m: FloatArray = field(default_factory=lambda: np.zeros((0, 4)))  # t_us, n, e, d of GNSS sent
+    gnss_truth: list[GnssGeodetic] = field(default_factory=list)  # a real log's GNSS before the cut
 
     @property
     def convention(self) -> Convention:
@@ -206,16 +207,7 @@ def from_log(
         first = next(g for g in gnss if g.fix_type >= FixType.FIX_3D)
         origin = Origin.from_deg(first.lat_deg, first.lon_deg, first.alt_m)
     windows_us = [(int(s * 1e6), int((s + d) * 1e6)) for s, d in outages_s]
-    good = [g for g in gnss if g.fix_type >= FixType.FIX_3D]
-    ref_rows = [
-        (g.t_us, *ned_from_geodetic(origin, math.radians(g.lat_deg), math.radians(g.lon_deg), g.alt_m, conv))
-        for g in good
-    ]
-    ref_arr = np.array(ref_rows, dtype=np.float64)
-    vel = np.array(
-        [np.asarray(g.vel_ned_mps, dtype=float) if g.vel_ned_mps is not None else np.full(3, np.nan) for g in good]
-    )
-    ref = Reference("gnss", ref_arr[:, 0].astype(np.int64), ref_arr[:, 1:], vel)
+    ref = reference_from_gnss(gnss, origin, conv)
     jammed = jam_reports(gnss, windows_us, seed=seed)
     return ReplayInput(
         name=Path(path).stem,
@@ -227,7 +219,23 @@ def from_log(
         reference=ref,
         outages=windows_us,
         gnss_input_ned_m=_gnss_as_ned(origin, jammed, conv),
+        gnss_truth=gnss,
     )
+
+
+def reference_from_gnss(gnss: list[GnssGeodetic], origin: Origin, conv: Convention) -> Reference:
+    """The real GNSS track (3-D fixes only) as a reference in the ``conv`` local frame of ``origin``."""
+    good = [g for g in gnss if g.fix_type >= FixType.FIX_3D]
+    if not good:
+        raise ValueError("no 3-D GNSS fix to use as the reference")
+    rows = [
+        (g.t_us, *ned_from_geodetic(origin, math.radians(g.lat_deg), math.radians(g.lon_deg), g.alt_m, conv))
+        for g in good
+    ]
+    arr = np.array(rows, dtype=np.float64)
+    vel = np.array([np.full(3, np.nan) if g.vel_ned_mps is None else np.asarray(g.vel_ned_mps, dtype=float)
+                    for g in good])
+    return Reference("gnss", arr[:, 0].astype(np.int64), arr[:, 1:], vel)
 
 
 def load_source(

@@ -222,7 +222,7 @@ def figure(path: Path, inp: ReplayInput, est: Estimates, title: str = "") -> Pat
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    t0 = inp.span_us[0]
+    t0 = 0  # absolute seconds on the autopilot/log clock, so --outage START reads off the axis
     fig, axes = plt.subplots(4, 1, figsize=(10, 10), sharex=True)
     labels = ["north (m)", "east (m)", "down (m)"]
     rt = (inp.reference.t_us - t0) / 1e6
@@ -239,7 +239,7 @@ def figure(path: Path, inp: ReplayInput, est: Estimates, title: str = "") -> Pat
     if len(est.pos_sigma_m):
         axes[3].plot(et, 3 * est.pos_sigma_m, "--", color="tab:gray", lw=0.8, label="3 sigma (reported)")
     axes[3].set_ylabel("error (m)")
-    axes[3].set_xlabel("time (s)")
+    axes[3].set_xlabel("time (s, autopilot clock)")
     for ax in axes:
         for a, b in inp.outages:
             ax.axvspan((a - t0) / 1e6, (b - t0) / 1e6, color="0.85", zorder=0)
