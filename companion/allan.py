@@ -20,10 +20,12 @@ The Allan variance model fitted (IEEE Std 952 / 1293 annex C)::
 
 is linear in (Q^2, N^2, B^2, K^2); the fit is non-negative weighted least squares (scipy ``nnls``) with
 weights from the error bound of Fig. 4, iterated so that the weights come from the model rather than
-from the noisy estimate itself. Neighbouring overlapping estimates are strongly correlated; the
-reported 1-sigma uncertainties inflate the least-squares covariance by the number of cluster times per
-octave to account for it (a heuristic, stated so). N is the white-noise density of the channel; K is the
-density of the bias random walk: those are the filter's noise settings.
+from the noisy estimate itself where the model lies below it (never above: see ``fit_noise``).
+Neighbouring overlapping estimates are strongly correlated; the reported 1-sigma uncertainties
+inflate the least-squares covariance by the number of cluster times per octave to account for it (a
+heuristic, stated so); ``chi2_per_dof`` says whether the model describes the curve at all.
+N is the white-noise density of the channel; K is the density of the bias random walk: those are the
+filter's noise settings.
 
 The computation is vectorised: one cumulative sum per channel (float64, mean removed first, as
 allantools does), then for each cluster size the second difference of the integrated signal is summed
@@ -97,6 +99,7 @@ class NoiseFit:
     N_at_1s: float  # classic read-off: the -1/2 line through the point of slope nearest -1/2, at tau = 1 s
     K_at_3s: float  # classic read-off: the +1/2 line through the point of slope nearest +1/2, at tau = 3 s
     #  (NaN when the curve never rises at about +1/2 within the data)
+    chi2_per_dof: float = math.nan  # goodness of fit: ~1 when the model describes the curve
 
     def avar_terms(self, tau_s: FloatArray) -> dict[str, FloatArray]:
         tau = np.asarray(tau_s, dtype=np.float64)
@@ -191,12 +194,19 @@ def fit_noise(curve: AllanCurve, *, min_clusters: float = FIT_MIN_CLUSTERS, iter
         xs, _res = nnls(Aw / scale, avar / sigma)
         x = xs / scale
         new_model = A @ x
-        model = np.where(new_model > 0, new_model, avar)
+        # weights from the model where it lies below the estimate, else from the estimate: a model that
+        # overshoots a point must not down-weight that point (that runs away to a wrong fixed point)
+        model = np.where(new_model > 0, np.minimum(new_model, avar), avar)
     # uncertainty: (J^T J)^-1 at the final weights, inflated for the correlation of neighbouring taus
     sigma = 2.0 * eps * model
     Aw = A / sigma[:, None]
     per_octave = max(len(tau) / max(math.log2(tau[-1] / tau[0]), 1e-9), 1.0) if len(tau) > 1 else 1.0
     cov = np.linalg.pinv(Aw.T @ Aw) * per_octave
+    model_fit = A @ x
+    dof = max(len(tau) - int(np.count_nonzero(x > 0)), 1)
+    # correlated points repeat each independent residual ~per_octave times in both the sum and the count
+    # of degrees of freedom, so the ratio stays comparable with 1
+    chi2 = float(np.sum(((avar - model_fit) / sigma) ** 2)) / dof
     var_x = np.clip(np.diag(cov), 0.0, None)
 
     def coef(j: int) -> tuple[float, float]:
@@ -209,6 +219,7 @@ def fit_noise(curve: AllanCurve, *, min_clusters: float = FIT_MIN_CLUSTERS, iter
     return NoiseFit(
         Q=q, N=nn, B=b, K=k, Q_sigma=qs, N_sigma=ns, B_sigma=bs, K_sigma=ks,
         tau_fit_s=(float(tau[0]), float(tau[-1])), B_from_min=b_min, tau_min_s=tau_min, N_at_1s=n1, K_at_3s=k3,
+        chi2_per_dof=chi2,
     )  # fmt: skip
 
 

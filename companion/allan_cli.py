@@ -89,6 +89,9 @@ def _config_key_for(keys: dict[str, Any], prefix: str, unit: str) -> str | None:
 
 # a still IMU: log171 on the ground shows 0.0005 rad/s and 0.01 m/s^2; handling it shows 0.03-0.3 rad/s
 STILL_GYRO_STD_RADPS = 0.01
+# chi-square per degree of freedom above which a fit is reported as poor (synthetic white noise plus
+# random walk gives 0.1-0.3; log171's still gyros 5-10; a vibration line or motion gives hundreds)
+POOR_FIT_CHI2 = 20.0
 STILL_ACC_NORM_STD_MPS2 = 0.1
 
 
@@ -241,6 +244,12 @@ def _table(results: list[Any], units: dict[str, dict[str, str]]) -> str:
             f"{r.name:8} {pm(f.N, f.N_sigma, f.resolved('N')):>24} {pm(f.B, f.B_sigma, f.resolved('B')):>22} "
             f"{pm(f.K, f.K_sigma, f.resolved('K')):>24} {pm(f.Q, f.Q_sigma, f.resolved('Q')):>20} "
             f"{f.B_from_min:12.3g} {f.tau_min_s:7.3g}s"
+        )
+    poor = [f"{r.name} (chi2/dof {r.fit.chi2_per_dof:.0f})" for r in results if r.fit.chi2_per_dof > POOR_FIT_CHI2]
+    if poor:
+        rows.append(
+            "poor fit, the noise model does not describe the curve (vibration line, motion, filtering?): "
+            + ", ".join(poor)
         )
     rows.append(
         "units (SI): " + "; ".join(f"{s}: " + ", ".join(f"{k} {v}" for k, v in u.items()) for s, u in units.items())

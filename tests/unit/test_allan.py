@@ -111,6 +111,15 @@ class TestNoiseFit:
         # one realisation pins K only loosely: the reported uncertainty is a real fraction of K
         assert 0.02 < np.median(sigmas) / K_TRUE < 1.0
 
+    def test_goodness_of_fit(self) -> None:
+        """The model describes white noise plus a walk (chi2/dof ~ 1 or below), not a vibration line."""
+        rng = np.random.default_rng(12)
+        y = simulate_white_plus_rrw(60_000, RATE_HZ, N_TRUE, K_TRUE, rng)
+        assert fit_noise(overlapping_adev(y, RATE_HZ)).chi2_per_dof < 2.0
+        t = np.arange(60_000) / RATE_HZ
+        shaken = y + 0.05 * np.sin(2 * np.pi * 3.0 * t)  # a 3 Hz vibration line: a bump near tau = 0.15 s
+        assert fit_noise(overlapping_adev(shaken, RATE_HZ)).chi2_per_dof > allan_cli.POOR_FIT_CHI2
+
     def test_bias_instability_flat_level(self) -> None:
         """A curve that is flat at level L gives B = L / 0.664 from the fit and from the minimum."""
         rate = 1.0
