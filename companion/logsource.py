@@ -177,7 +177,7 @@ def _windows_for(key: str) -> tuple[tuple[int, int] | None, tuple[int, int] | No
 def _fix_type(value: float) -> FixType:
     try:
         return FixType(int(value))
-    except ValueError:
+    except (ValueError, OverflowError):  # unknown numbers, NaN, inf: no usable fix
         return FixType.NO_FIX
 
 
