@@ -55,6 +55,7 @@ class PtyEmulator:
         self.stats = {"frames": 0, "bytes": 0, "dropped_bytes": 0, "garbage_injected": 0, "corrupted": 0,
                       "rx_bytes": 0, "replies": 0, "unplugs": 0}  # fmt: skip
         self.done = threading.Event()  # set when every frame has been played
+        self.wall0: float | None = None  # time.monotonic() of the first sample time once playing
         self._make_pty()
 
     # --- pty --------------------------------------------------------------------------------------
@@ -169,15 +170,23 @@ class PtyEmulator:
 
     # --- thread -----------------------------------------------------------------------------------
 
-    def start(self) -> Self:
+    def start(self, *, at: float | None = None, t0_us: int | None = None) -> Self:
+        """Start playing. ``at``: the ``time.monotonic()`` at which sample time ``t0_us`` is played
+        (default: now, and the first frame's time); emulators given the same pair stay in step."""
+        self._at = at
+        self._t0_us = t0_us
         self._stop.clear()
         self._thread = threading.Thread(target=self._run, name=f"emu-{self.name}", daemon=True)
         self._thread.start()
         return self
 
     def _run(self) -> None:
-        wall0 = time.monotonic()
-        t0_us: int | None = None
+        at = getattr(self, "_at", None)
+        while at is not None and not self._stop.is_set() and time.monotonic() < at:
+            self._poll_rx(min(0.05, max(0.0, at - time.monotonic())))  # answer commands while waiting
+        wall0 = time.monotonic() if at is None else at
+        t0_us: int | None = getattr(self, "_t0_us", None)
+        self.wall0 = wall0
         while not self._stop.is_set():
             for t_us, frame in self.frames():
                 if t0_us is None:

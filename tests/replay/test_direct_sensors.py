@@ -1,0 +1,183 @@
+"""End to end with direct serial sensors: ``companion run --imu mti:PTY --gps novatel:PTY --autopilot udpin:...``.
+
+The simulated helicopter is played through an MTi emulator and a NovAtel emulator on pseudo-terminals
+(the service opens them through pyserial as it would /dev/ttyUSB0) in real time, with a short hover
+and a GNSS jamming outage. The autopilot is sitl.replay's scripted autopilot on loopback UDP: it streams
+no sensors, only HEARTBEAT and the EKF origin, answers TIMESYNC on a boot clock that runs with the
+emulators' sample time, and records the estimates the service sends back, which are scored against
+the truth exactly as the MAVLink-input end-to-end test scores them.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import json
+import math
+import os
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+
+from sitl.emulators import MtiEmulator, NovatelEmulator
+from sitl.replay import Player, ReplayResult, ScriptedAutopilot, finish, free_udp_port, stop_service
+from sitl.replay_source import ReplayInput, from_scenario
+
+pytestmark = [pytest.mark.e2e, pytest.mark.slow]
+
+# a short version of hover-jam15: 14 s to converge, 6 s outage, 8 s after (real time: ~30 s)
+SCENARIO = """
+name = "hover-direct"
+description = "short hover with a jamming outage, for the direct-sensor end-to-end test"
+seed = 1
+[origin]
+lat_deg = 22.4196
+lon_deg = 114.2068
+alt_m = 20.0
+[vehicle]
+start_ned_m = [0.0, 0.0, -15.0]
+heading_deg = 30.0
+lever_arm_body_m = [0.10, 0.0, -0.35]
+wander_m = 2.0
+wander_yaw_deg = 6.0
+[[segments]]
+kind = "hover"
+duration_s = 28.0
+[imu]
+class = "mti"
+rate_hz = 100.0
+[gnss]
+class = "rt2"
+rate_hz = 20.0
+[[outages]]
+start_s = 14.0
+duration_s = 6.0
+profile = "silence"
+"""
+
+MAX_NORMAL_H_RMS_M = 1.5
+MAX_OUTAGE_H_RMS_M = 3.0
+MAX_OUTAGE_H_END_M = 6.0
+
+
+async def _fly(inp: ReplayInput, port: int, mti: MtiEmulator, nov: NovatelEmulator) -> ScriptedAutopilot:
+    loop = asyncio.get_running_loop()
+    proto = ScriptedAutopilot(inp)
+    transport, _ = await loop.create_datagram_endpoint(lambda: proto, remote_addr=("127.0.0.1", port))
+    t0 = inp.span_us[0]
+    from pymavlink.dialects.v20 import ardupilotmega as mav2
+
+    hb = proto.mav.heartbeat_encode(mav2.MAV_TYPE_HELICOPTER, mav2.MAV_AUTOPILOT_ARDUPILOTMEGA, 0, 0,
+                                    mav2.MAV_STATE_ACTIVE)  # fmt: skip
+    try:
+        deadline = time.monotonic() + 20.0
+        while not proto.service_seen.is_set():
+            assert time.monotonic() < deadline, "the service did not answer on the autopilot link"
+            proto.send(hb)
+            proto.send_origin()
+            with contextlib.suppress(TimeoutError):
+                await asyncio.wait_for(proto.service_seen.wait(), 0.25)
+        # the sensors start 1 s from now; the autopilot's boot clock is the sample time from then on
+        at = time.monotonic() + 1.0
+        mti.start(at=at, t0_us=t0)
+        nov.start(at=at, t0_us=t0)
+        end_us = inp.span_us[1]
+        next_hb = next_origin = 0.0
+        while True:
+            now = time.monotonic()
+            proto.now_us = t0 + int((now - at) * 1e6)
+            if proto.now_us > end_us + 1_000_000:
+                break
+            if now >= next_hb:
+                proto.send(hb)
+                next_hb = now + 1.0
+            if now >= next_origin:
+                proto.send_origin()
+                next_origin = now + 5.0
+            await asyncio.sleep(0.005)
+    finally:
+        transport.close()
+    return proto
+
+
+@pytest.fixture(scope="module")
+def flown(tmp_path_factory: pytest.TempPathFactory) -> tuple[ReplayResult, dict[str, object]]:
+    """Fly the short scenario once through the real service process with direct sensors."""
+    d: Path = tmp_path_factory.mktemp("direct")
+    (d / "hover-direct.toml").write_text(SCENARIO)
+    inp = from_scenario(str(d / "hover-direct.toml"), seed=2)
+    mti = MtiEmulator(inp.imu, inp.attitude)
+    nov = NovatelEmulator(inp.gnss)
+    port = free_udp_port()
+    exe = Path(sys.executable).with_name("companion")
+    cmd = [str(exe), "run", "--autopilot", f"udpin:127.0.0.1:{port}", "--record-dir", str(d),
+           "--imu", f"mti:{mti.path}:115200", "--gps", f"novatel:{nov.path}:115200"]  # fmt: skip
+    env = {**os.environ, "COMPANION_LOG_FORMAT": "json"}
+    with (d / "service.log").open("wb") as logf:
+        proc = subprocess.Popen(cmd, stdout=logf, stderr=subprocess.STDOUT, env=env)
+        try:
+            proto = asyncio.run(_fly(inp, port, mti, nov))
+        finally:
+            code = stop_service(proc)
+            stats: dict[str, object] = {"mti": dict(mti.stats), "novatel": dict(nov.stats),
+                                        "mti_commands": list(mti.commands), "novatel_commands": list(nov.commands)}
+            mti.close()
+            nov.close()
+    res = finish(proto, Player(proto), mode="direct")  # no IMU over MAVLink: no latency figures
+    res.service_exit = code
+    stats["log"] = (d / "service.log").read_text(errors="replace")
+    s = res.score
+    print(f"direct sensors: {s.n_estimates} estimates at {s.output_rate_hz:.1f} Hz, normal h/v RMS "
+          f"{s.normal_h_rms_m:.2f}/{s.normal_v_rms_m:.2f} m, outage " +
+          ", ".join(f"h RMS {o.h_rms_m:.2f} m end {o.h_end_m:.2f} m max gap {o.max_gap_s:.3f} s" for o in s.outages))
+    return res, stats
+
+
+class TestDirectSensors:
+    """The service on direct MTi + NovAtel sensors keeps the autopilot supplied."""
+
+    def test_devices_were_configured(self, flown: tuple[ReplayResult, dict[str, object]]) -> None:
+        """The service sent the MTi and NovAtel set-ups and both emulators streamed."""
+        _, stats = flown
+        assert stats["mti_commands"] == [0x30, 0xC0, 0x10]
+        assert stats["novatel_commands"][:2] == ["UNLOGALL", "LOG BESTPOSB ONTIME 0.05"]  # type: ignore[index]
+        assert stats["mti"]["frames"] > 1000  # type: ignore[index]
+
+    def test_estimates_flow_and_are_finite(self, flown: tuple[ReplayResult, dict[str, object]]) -> None:
+        """Estimates come back at the output rate, all finite."""
+        res, stats = flown
+        s = res.score
+        assert s.n_estimates > 100, _tail(stats)
+        assert s.nonfinite == 0
+        assert 15.0 <= s.output_rate_hz <= 40.0
+
+    def test_estimates_track_the_truth(self, flown: tuple[ReplayResult, dict[str, object]]) -> None:
+        """With GNSS, the estimate sits on the simulated truth (autopilot frame, autopilot time base)."""
+        res, stats = flown
+        assert res.score.normal_h_rms_m < MAX_NORMAL_H_RMS_M, _tail(stats)
+        assert res.score.normal_v_rms_m < 2 * MAX_NORMAL_H_RMS_M
+
+    def test_outage(self, flown: tuple[ReplayResult, dict[str, object]]) -> None:
+        """Through the GNSS silence the estimates continue and the error stays bounded."""
+        res, _ = flown
+        (o,) = res.score.outages
+        assert o.max_gap_s < 0.3
+        assert math.isfinite(o.h_rms_m) and o.h_rms_m < MAX_OUTAGE_H_RMS_M
+        assert o.h_end_m < MAX_OUTAGE_H_END_M
+
+    def test_service_exits_cleanly(self, flown: tuple[ReplayResult, dict[str, object]]) -> None:
+        """SIGTERM stops the service with exit code 0."""
+        res, stats = flown
+        assert res.service_exit == 0, _tail(stats)
+
+
+def _tail(stats: dict[str, object]) -> str:
+    lines = str(stats.get("log", "")).splitlines()
+    keep = [ln for ln in lines if any(k in ln for k in ("warning", "error", "serial", "mti", "novatel"))]
+    with contextlib.suppress(Exception):
+        keep = [json.dumps(json.loads(ln)) for ln in keep]
+    return "\n".join(keep[-30:]) or "\n".join(lines[-30:])
+
