@@ -173,16 +173,16 @@ def propagate(
 
     - attitude: ``q+ = q ⊗ exp(omega_bar dt)`` (exact exponential map of eqs. (15)-(16)), with
       ``omega_bar = w~ - omega_b - n_omega - C^T omega_ie^n`` (eq. (17); the earth/transport-rate term
-      is passed precomputed as ``rate_corr_body_radps``), then renormalised;
-    - velocity: ``v+ = v + (C_b^n a_mid + g + acc_corr) dt`` where ``a_mid = a_bar + 0.5 θ × a_bar`` is
-      the specific force rotated to the middle of the step (first-order midpoint attitude) -- eq. (13);
+      is passed precomputed as ``rate_corr_body_radps``); |q_i| is kept (see the note below);
+    - velocity: ``v+ = v + (C_b^n(q_mid) a_bar + g + acc_corr) dt`` with q_mid the exact half-way
+      attitude of the step (``q + q+`` normalised) -- eq. (13);
       ``acc_corr`` carries the optional Coriolis/transport terms of eq. (1);
     - position: trapezoid ``p+ = p + 0.5 (v + v+) dt``;
     - biases: eqs. (9), (11), (20): constant over the step, plus the noise increments ``W`` (augmented).
 
     ``W`` ``(N, 15)`` holds the process-noise rows of the augmented form (None: additive form).
-    The products are written as outer products times constant tensors (``_XI_BILIN``, ``_CROSS_BILIN``,
-    ``_ROT_TRILIN``): about 40 numpy calls per step for the whole batch (the hot path).
+    The products are written as outer products times constant tensors (``_XI_BILIN``,
+    ``_ROT_TRILIN``): about 35 numpy calls per step for the whole batch (the hot path).
     """
     n = X.shape[0]
     # Work on the transposed copy Z (19, N): every state block is then a contiguous row block, which
@@ -203,17 +203,17 @@ def propagate(
     # propagated exactly (no per-point renormalisation, which would shrink the attitude spread by
     # ~(γσ)^2/3 per step); |q_i| is preserved, only the mean is renormalised (``state_mean``).
     q_new = np.cos(half) * q + _XI_BILIN_T @ (q[:, None, :] * (theta * k)[None, :, :]).reshape(12, n)
-    n2 = _ONES4 @ (q * q)  # |q_i|^2: the rotation below uses q_i / |q_i|
     if accel_scale:
         a_bar = acc_body_mps2[:, None] * (1.0 + Z[ACC_W]) - Z[ACC_B]  # AS variant of eq. (10)
     else:
         a_bar = acc_body_mps2[:, None] - (_SEL_AB_AW_T if awnb else _SEL_AB_T) @ Z  # Lau et al. eq. (10)
     if W is not None:
         a_bar -= WT[NOISE_ACC]  # n_b
-    a_mid = a_bar + _CROSS_BILIN_T @ (theta[:, None, :] * a_bar[None, :, :]).reshape(9, n)
-    # C_b^n(q) a_mid, eq. (14) as a trilinear form in (q, q, a)
-    acc_ned = _ROT_TRILIN_T @ ((q[:, None, :] * q[None, :, :]).reshape(16, 1, n) * a_mid[None, :, :]).reshape(48, n)
-    acc_ned /= n2
+    # C_b^n at the middle of the step: q + q+ (|q| = |q+|) is the exact half-way rotation, so
+    # C(q_mid) = C_quad(q + q+) / |q + q+|^2 with eq. (14) as a quadratic form (trilinear with a_bar)
+    qm = q + q_new
+    acc_ned = _ROT_TRILIN_T @ ((qm[:, None, :] * qm[None, :, :]).reshape(16, 1, n) * a_bar[None, :, :]).reshape(48, n)
+    acc_ned /= _ONES4 @ (qm * qm)
     acc_ned += grav_ned_mps2[:, None]  # Lau et al. eq. (13)
     if acc_corr_ned_mps2 is not None:
         acc_ned += acc_corr_ned_mps2[:, None]
@@ -303,10 +303,9 @@ _SEL_AB = np.zeros((N_STATE, 3))
 _SEL_AB[ACC_B] = np.eye(3)
 _SEL_AB_AW = _SEL_AB.copy()
 _SEL_AB_AW[ACC_W] = np.eye(3)
-_XI_BILIN, _CROSS_BILIN, _ROT_TRILIN, _LEVER_TENSOR = _build_tensors()
+_XI_BILIN, _CROSS_BILIN, _ROT_TRILIN, _LEVER_TENSOR = _build_tensors()  # _CROSS_BILIN: cross_batch's tensor
 # transposed forms for the column-major hot path of ``propagate``
 _XI_BILIN_T = np.ascontiguousarray(0.5 * _XI_BILIN.T)
-_CROSS_BILIN_T = np.ascontiguousarray(_CROSS_BILIN.T)
 _ROT_TRILIN_T = np.ascontiguousarray(_ROT_TRILIN.T)
 _SEL_AB_T = np.ascontiguousarray(_SEL_AB.T)
 _SEL_AB_AW_T = np.ascontiguousarray(_SEL_AB_AW.T)
