@@ -361,7 +361,7 @@ def acceptance(agg: dict[str, dict[str, dict[str, tuple[float, float]]]],
         long = any(b - a >= 30.0 for a, b in outages.get(s, []))
         checks = [("<= 1/2 free DR", rms <= 0.5 * dr)]
         checks.append(("<= 1/2 hold", rms <= 0.5 * hold) if long else ("<= 1/10 hold", rms <= 0.1 * hold))
-        if math.isfinite(bench):
+        if math.isfinite(bench) and not long:  # the issue asks this of the 15 s scenarios
             checks.append(("beats benchmark", rms < bench))
         verdict = ", ".join(f"{c}: {'yes' if ok else 'NO'}" for c, ok in checks)
         out.append(f"- {s}: default RMS {rms:.2f} m (free DR {dr:.2f}, hold {hold:.2f}, benchmark {bench:.2f}): "
@@ -438,10 +438,12 @@ def figures(results: list[dict[str, Any]], out: Path) -> list[Path]:
                 ax.plot(sec(t_us[w2]), pos[w2, ax_i], "-", color="tab:blue", lw=1.3, label="PPS+AWNB estimate")
                 ax.plot(sec(tt[win]), fd["truth_ant"][win, ax_i], "--", color="k", lw=1.0,
                         label="GNSS without jamming (true antenna)")
-                gy = fd["gnss_pos"][gw, ax_i]
-                gsel = np.abs(gy) < 1e5
-                ax.plot(sec(fd["gnss_t_us"][gw])[gsel], gy[gsel], "-.", color="tab:orange", lw=1.0,
-                        label="input to the filter")
+                gy = fd["gnss_pos"][gw, ax_i].copy()
+                gt = sec(fd["gnss_t_us"][gw])
+                gy[np.abs(gy) >= 1e5] = np.nan  # "zeros" reports: far away, not drawn
+                gaps = np.flatnonzero(np.diff(gt) > 1.0)  # silence: do not draw across it
+                gt, gy = np.insert(gt, gaps + 1, np.nan), np.insert(gy, gaps + 1, np.nan)
+                ax.plot(gt, gy, "-.", color="tab:orange", lw=1.0, label="input to the filter")
                 ax.set_ylabel(f"{'NED'[ax_i]} (m)")
                 ax.grid(True, alpha=0.3)
             axes[0].legend(loc="best", fontsize=8)

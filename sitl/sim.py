@@ -69,6 +69,8 @@ class SimFlight:
     ahrs_err_rad: FloatArray  # (N_ahrs, 3) roll/pitch/yaw error of the AHRS output
     gnss_truth: GnssTruth
     lever_arm_body_m: FloatArray = field(default_factory=lambda: np.zeros(3))
+    # the GNSS reports' geodetic positions are the exact WGS84 tangent-plane inverse of the truth
+    convention: str = "wgs84"
 
     @property
     def t0_us(self) -> int:
