@@ -179,6 +179,8 @@ class Core:
         self._next_timesync_us = 0
         self._next_stats_us = 0
         self._last_watchdog_us = 0
+        self._imu_back_run = 0
+        self.host_us = 0  # the latest host time the core was given (it never reads a clock itself)
         cfg.on_change(self._config_changed)
 
     # ==================================================================== helpers
@@ -244,6 +246,7 @@ class Core:
     def on_message(self, msg: Any, host_us: int, link: str = "autopilot") -> None:
         """One parsed message from a link (the autopilot's, or the GCS's for what is addressed to us)."""
         kind = msg.get_type()
+        self.host_us = max(self.host_us, host_us)
         if kind == "BAD_DATA":
             self.reject("bad_data", link=link)
             return
@@ -315,6 +318,8 @@ class Core:
     def on_direct_sample(self, sample: object, host_us: int | None = None) -> None:
         """A sample from a direct serial driver, stamped on the host monotonic clock (t_us)."""
         t_host = int(getattr(sample, "t_us", -1))
+        if host_us is not None:
+            self.host_us = max(self.host_us, host_us)
         t_ap = self.mapper.to_autopilot_us(t_host)
         if t_ap is None:
             self.reject("direct_sample_before_time_sync")
@@ -354,11 +359,13 @@ class Core:
     def _on_imu(self, s: ImuSample, host_us: int) -> None:
         last = self.last_imu_us
         if last is not None and s.t_us <= last:
-            if s.t_us < last - 5_000_000:
+            self._imu_back_run += 1
+            if s.t_us < last - 5_000_000 or self._imu_back_run >= 50:  # far back, or back for 0.5 s at 100 Hz
                 self._autopilot_restarted(f"IMU time went back {(last - s.t_us) / 1e6:.1f} s")
             else:
                 self.reject("imu_duplicate" if s.t_us == last else "imu_time_backwards")
                 return
+        self._imu_back_run = 0
         gap_us = 0 if self.last_imu_us is None else s.t_us - self.last_imu_us
         self.last_imu_us = s.t_us
         self.last_imu_host_us = host_us
@@ -435,7 +442,9 @@ class Core:
         if t_us is None:
             self.reject("gps_unix_time_unmapped")
             return
-        self._on_gnss(decode_gps(msg, t_us), host_us)
+        g = decode_gps(msg, t_us)
+        delay_s = float(self.cfg["inputs.gps_delay_s"])
+        self._on_gnss(dataclasses.replace(g, age_s=delay_s) if delay_s > 0 else g, host_us)
 
     def _on_gnss(self, g: GnssGeodetic, host_us: int) -> None:
         self.last_geodetic = g
@@ -521,6 +530,7 @@ class Core:
             self.log.warning("origin_changed", lat=math.degrees(origin.lat_rad), lon=math.degrees(origin.lon_rad))
             self.text("warning", "Nav: EKF origin changed, re-basing")
             self.origin = None
+            self.last_good_fix = None  # expressed in the old frame
             self._drop_filter("EKF origin changed")
         self._use_origin(origin, "autopilot")
 
@@ -674,7 +684,7 @@ class Core:
             return
         self._ekf_want = wanted
         self._ekf_pending = {"set": wanted, "attempts": 0, "sent_us": 0, "why": why}
-        self._send_ekf_source(time.monotonic_ns() // 1000)
+        self._send_ekf_source(self.host_us)
 
     def _send_ekf_source(self, host_us: int) -> None:
         p = self._ekf_pending
@@ -760,6 +770,7 @@ class Core:
 
     # -------------------------------------------------------------------- periodic (host time)
     def tick(self, host_us: int) -> None:
+        self.host_us = max(self.host_us, host_us)
         if host_us >= self._next_hb_us and self.ap_sysid is not None:
             self._next_hb_us = host_us + int(1e6 / float(self.cfg["mavlink.heartbeat_hz"]))
             self.emit("all", self.enc.heartbeat())
@@ -830,7 +841,7 @@ class Core:
     # -------------------------------------------------------------------- TIMESYNC, params, commands to us
     def _on_timesync(self, msg: Any, host_us: int, link: str) -> None:
         if msg.tc1 == 0:  # a request: answer with our clock (host monotonic ns), ts1 echoed
-            self.emit(link, self.enc.timesync(time.monotonic_ns(), int(msg.ts1)))
+            self.emit(link, self.enc.timesync(host_us * 1000, int(msg.ts1)))
         elif int(msg.ts1) in self._timesync_sent:
             self.mapper.observe_timesync(int(msg.ts1), int(msg.tc1), host_us * 1000)
 

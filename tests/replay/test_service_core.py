@@ -1,0 +1,214 @@
+"""The service's sans-I/O core on a virtual host clock: real pymavlink bytes both ways, no sockets.
+
+Covers what is awkward over a socket: determinism of replay speed, filter faults, origin changes,
+stream re-requests, TIMESYNC, an autopilot reboot, an unacknowledged command, the lever arm.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable
+from typing import Any
+
+import numpy as np
+import pytest
+from pymavlink.dialects.v20 import ardupilotmega as mav2
+
+from companion.config import build_config
+from companion.service import Core, DropOldestQueue
+from estimator.geodesy import Origin
+from tests.replay.test_service_peer import ORIGIN, T0_US, Flight, NullLog, Peer
+
+
+class _Wire:
+    def __init__(self) -> None:
+        self.buf: list[bytes] = []
+
+    def sendto(self, data: bytes, addr: Any = None) -> None:
+        self.buf.append(bytes(data))
+
+    def is_closing(self) -> bool:
+        return False
+
+    def close(self) -> None:
+        pass
+
+
+class Bench:
+    """Peer <-> Core through packed bytes; host time = start + sensor time / speed."""
+
+    def __init__(self, sets: list[str] | None = None, peer: Peer | None = None, speed: float = 1.0) -> None:
+        self.cfg = build_config(None, {"recorder.enabled": False}, sets or [])
+        self.log = NullLog()
+        self.rx = mav2.MAVLink(None)
+        self.rx.robust_parsing = True
+        self.core = Core(self.cfg, self.log, self._emit)
+        self.peer = peer or Peer()
+        self.peer.transport = _Wire()
+        self.speed = speed
+        self.host_us = 1_000_000_000
+        self.t = T0_US
+
+    def _emit(self, dest: str, msg: Any) -> None:
+        buf = self.core.enc.pack(msg)
+        if dest in ("all", "autopilot"):
+            self.peer.datagram_received(buf, None)
+
+    def deliver(self) -> None:
+        wire = self.peer.transport
+        for b in wire.buf:
+            for m in self.rx.parse_buffer(b) or []:
+                self.core.on_message(m, self.host_us, "autopilot")
+        wire.buf.clear()
+
+    def run(self, seconds: float, before_step: Callable[[int], bool] | None = None) -> None:
+        end = self.t + int(seconds * 1e6)
+        while self.t < end:
+            if before_step is None or before_step(self.t):
+                self.peer.step(self.t)
+            self.deliver()
+            k = (self.t - T0_US) // 10_000
+            if k % 5 == 0:
+                self.core.tick(self.host_us)
+            self.t += 10_000
+            self.host_us += int(10_000 / self.speed)
+
+    def vpe(self) -> list[Any]:
+        return self.peer.of_type("VISION_POSITION_ESTIMATE")
+
+
+class TestDeterminism:
+    """Estimation runs on sensor time only: the replay speed does not change a single estimate."""
+
+    def test_same_estimates_at_1x_and_20x(self) -> None:
+        """The same input at 1x and 20x host pacing gives identical estimates (time, position, covariance)."""
+        fl = Flight(outage_us=(T0_US + 5_000_000, T0_US + 9_000_000))
+        runs = []
+        for speed in (1.0, 20.0):
+            b = Bench(peer=Peer(flight=fl), speed=speed)
+            b.run(14.0)
+            runs.append([(m.usec, m.x, m.y, m.z, tuple(m.covariance), m.reset_counter) for m in b.vpe()])
+        assert len(runs[0]) > 300
+        assert runs[0] == runs[1]
+
+
+class TestFaults:
+    """A FilterFault resets the filter and increments reset_counter; estimates stay finite."""
+
+    def test_filter_fault_recovery(self) -> None:
+        """A non-positive-definite P (a failed Cholesky in predict) -> reset from the latest good fix."""
+        b = Bench()
+        b.run(3.0)
+        f = b.core.filter
+        assert f is not None and f.initialized
+        f.set_covariance(-np.eye(19))
+        b.run(2.0)
+        assert b.core.counters["filter_fault"] >= 1
+        vpe = b.vpe()
+        assert vpe[-1].reset_counter >= 1
+        assert all(math.isfinite(v) for m in vpe for v in (m.x, m.y, m.z, *m.covariance))
+        assert any("filter fault" in t for t in b.peer.texts())
+        fl = Flight()
+        assert math.hypot(vpe[-1].x - fl.pos(vpe[-1].usec)[0], vpe[-1].y - fl.pos(vpe[-1].usec)[1]) < 1.0
+
+    @pytest.mark.parametrize("ahead_s", [10.0, 1.0])
+    def test_autopilot_reboot(self, ahead_s: float) -> None:
+        """IMU time going back (reboot), far or for 0.5 s running: the service starts over and estimates again."""
+        b = Bench()
+        b.t = T0_US + int(ahead_s * 1e6)
+        b.run(3.0)
+        n = len(b.vpe())
+        b.t = T0_US  # the autopilot restarted: its clock starts again
+        b.peer.received.clear()
+        b.run(4.0)
+        assert n > 50
+        assert any("autopilot restarted" in t for t in b.peer.texts())
+        assert len(b.vpe()) > 50 and b.vpe()[-1].usec < T0_US + 5_000_000
+
+
+class TestOrigin:
+    """A different EKF origin from the autopilot re-bases the estimate (re-initialised, reset_counter)."""
+
+    def test_origin_change(self) -> None:
+        """After a new GPS_GLOBAL_ORIGIN 100 m north, estimates are 100 m further south."""
+        b = Bench()
+        b.run(3.0)
+        b.peer.origin = Origin.from_deg(math.degrees(ORIGIN.lat_rad) + 100.0 / 111319.49,
+                                        math.degrees(ORIGIN.lon_rad), ORIGIN.alt_m)
+        b.peer.send_origin()
+        b.run(3.0)
+        last = b.vpe()[-1]
+        fl = Flight()
+        assert last.x == pytest.approx(fl.pos(last.usec)[0] - 100.0, abs=1.0)
+        assert last.reset_counter == 1
+        assert any("origin changed" in t for t in b.peer.texts())
+
+
+class TestLinkServices:
+    """Stream re-requests, TIMESYNC answers, command retries, identity."""
+
+    def test_stream_rerequested_when_it_stops(self) -> None:
+        """GPS_RAW_INT silent for longer than stream_timeout_s (host time): asked for again."""
+        b = Bench(["inputs.stream_timeout_s=1.0"])
+        b.run(2.0)
+        before = [c for c in b.peer.commands if c.command == 511 and int(c.param1) == 24]
+        silent = Flight(outage_us=(0, 1 << 62), gps_silent=True)
+        b.peer.flight = silent
+        b.run(3.0)
+        after = [c for c in b.peer.commands if c.command == 511 and int(c.param1) == 24]
+        assert len(before) == 1 and len(after) >= 2
+        assert b.core.counters["stream_rerequest"] >= 1
+
+    def test_timesync_answered(self) -> None:
+        """TIMESYNC with tc1 = 0 is answered with our clock and ts1 echoed."""
+        b = Bench()
+        b.run(1.0)
+        b.peer.send(b.peer.mav.timesync_encode(0, 123456789))
+        b.deliver()
+        replies = [m for m in b.peer.of_type("TIMESYNC") if m.ts1 == 123456789]
+        assert replies and replies[0].tc1 > 0
+
+    def test_unacknowledged_source_switch_gives_up_loudly(self) -> None:
+        """No COMMAND_ACK at all: 1 + retries sends, then an error STATUSTEXT."""
+        fl = Flight(outage_us=(T0_US + 2_000_000, T0_US + 30_000_000))
+        b = Bench(["ekf_source.retries=2", "ekf_source.ack_timeout_s=0.2"], peer=Peer(flight=fl, ekf_results=[-1] * 10))
+        b.run(6.0)
+        sends = [c for c in b.peer.commands if c.command == mav2.MAV_CMD_SET_EKF_SOURCE_SET]
+        assert len(sends) == 3 and [c.confirmation for c in sends] == [0, 1, 2]
+        assert any("not acknowledged" in t for t in b.peer.texts())
+        assert b.core.counters["ekf_source_failed"] == 1
+
+    def test_never_sends_before_sysid_or_as_255(self) -> None:
+        """Nothing is sent before the autopilot is heard; then everything as its sysid."""
+        b = Bench()
+        assert b.core.ap_sysid is None
+        b.core.tick(b.host_us)
+        assert b.peer.received == []
+        b.run(1.0)
+        assert b.peer.received and all(m.get_srcSystem() == 1 for _, m in b.peer.received)
+
+
+class TestLeverArm:
+    """The GNSS antenna lever arm is removed with the current attitude."""
+
+    def test_estimate_is_imu_not_antenna(self) -> None:
+        """Antenna 1 m forward of the IMU: the estimate is 1 m behind the GPS position along the heading."""
+        b = Bench(["frames.lever_arm_x_m=1.0"])
+        b.run(6.0)
+        fl = Flight()
+        last = b.vpe()[-1]
+        d = np.array([last.x, last.y]) - fl.pos(last.usec)[:2]
+        expect = -np.array([math.cos(fl.yaw_rad), math.sin(fl.yaw_rad)])
+        np.testing.assert_allclose(d, expect, atol=0.15)
+
+
+class TestQueue:
+    """The bounded input queue drops the oldest item when full and counts it."""
+
+    def test_drop_oldest(self) -> None:
+        """Putting 10 into a queue of 4 keeps the newest 4 and counts 6 drops."""
+        q = DropOldestQueue(4)
+        for i in range(10):
+            q.put(i)
+        assert len(q) == 4 and q.dropped == 6
+        assert list(q._q) == [6, 7, 8, 9]
