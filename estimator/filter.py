@@ -23,7 +23,6 @@ import numpy as np
 
 from estimator import model as M
 from estimator.geodesy import EARTH_RATE_RADPS, WGS84_A_M, gravity_mps2
-from estimator.quaternion import euler_cov_from_rotvec_cov, rotvec_cov_from_quat_cov
 from estimator.types import (
     AttitudeSample,
     FixType,
@@ -152,6 +151,26 @@ def _vec3(a: object) -> FloatArray | None:
     except (TypeError, ValueError):
         return None
     return v if np.isfinite(v).all() else None
+
+
+def _euler_cov(q: FloatArray, p_qq: FloatArray) -> FloatArray:
+    """Roll/pitch/yaw covariance from the quaternion block: E (4 Ξ^T P_qq Ξ) E^T (scalar-math fast path).
+
+    Same result as ``euler_cov_from_rotvec_cov(q, rotvec_cov_from_quat_cov(q, p_qq))``.
+    """
+    w, a, b, c = (float(v) for v in q)
+    xi = np.array([[-a, -b, -c], [w, -c, b], [c, w, -a], [-b, a, w]])
+    n2 = w * w + a * a + b * b + c * c
+    roll = math.atan2(2.0 * (w * a + b * c), n2 - 2.0 * (a * a + b * b))
+    pitch = math.asin(max(-1.0, min(1.0, 2.0 * (w * b - c * a) / n2)))
+    sr, cr = math.sin(roll), math.cos(roll)
+    cp = math.cos(pitch)
+    cp = cp if abs(cp) > 1e-6 else math.copysign(1e-6, cp)
+    tp = math.sin(pitch) / cp
+    e = np.array([[1.0, sr * tp, cr * tp], [0.0, cr, -sr], [0.0, sr / cp, cr / cp]])
+    j = (2.0 / n2) * (e @ xi.T)  # d(euler)/dq on the tangent space
+    out: FloatArray = j @ p_qq @ j.T
+    return 0.5 * (out + out.T)
 
 
 _EMPTY = np.zeros(0)
@@ -731,8 +750,7 @@ class NavFilter:
         x, P = self._x, self._P
         q = x[M.QUAT].copy()
         sign = 1.0 if q[0] >= 0.0 else -1.0
-        cov_rv = rotvec_cov_from_quat_cov(q, P[M.QUAT, M.QUAT])
-        att_cov = euler_cov_from_rotvec_cov(q, cov_rv)
+        att_cov = _euler_cov(q, P[M.QUAT, M.QUAT])
         return NavState(
             t_us=self._t_us,
             pos_ned_m=x[M.POS].copy(),
@@ -744,7 +762,7 @@ class NavFilter:
             gyro_body_radps=self._gyro_raw - x[M.GYR_B],
             pos_cov_ned_m2=P[M.POS, M.POS].copy(),
             vel_cov_ned_m2ps2=P[M.VEL, M.VEL].copy(),
-            att_cov_rad2=0.5 * (att_cov + att_cov.T),
+            att_cov_rad2=att_cov,
             mode=self.mode,
             reset_count=self.reset_count,
             extra={k: float(v) for k, v in self.counters().items()},

@@ -88,6 +88,18 @@ class TestLifecycle:
         assert s.mode is Mode.NORMAL and s.reset_count == 0
         assert s.extra["imu_steps"] == 10.0
 
+    def test_attitude_covariance_matches_reference_mapping(self) -> None:
+        """state().att_cov_rad2 equals E (4 Ξ^T P_qq Ξ) E^T computed by the quaternion helpers."""
+        from estimator.quaternion import euler_cov_from_rotvec_cov, quat_exp, rotvec_cov_from_quat_cov
+
+        f = NavFilter()
+        f.initialize(0, np.zeros(3), np.zeros(3), quat_exp(np.array([0.3, -0.4, 2.0])))
+        for k in range(1, 30):
+            f.predict(ImuSample(k * 10_000, np.array([0.5, 0.2, -9.7]), np.array([0.1, 0.2, -0.3])))
+        q, P = f.x[M.QUAT], f.P
+        ref = euler_cov_from_rotvec_cov(q, rotvec_cov_from_quat_cov(q, P[M.QUAT, M.QUAT]))
+        np.testing.assert_allclose(f.state().att_cov_rad2, ref, rtol=1e-9, atol=1e-15)
+
     def test_reset_counts_and_restarts(self) -> None:
         """reset re-initialises at the given state and increments reset_count."""
         f = _filter(steps=10)
