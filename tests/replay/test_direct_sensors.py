@@ -23,12 +23,13 @@ from pathlib import Path
 import pytest
 
 from sitl.emulators import MtiEmulator, NovatelEmulator
-from sitl.replay import Player, ReplayResult, ScriptedAutopilot, finish, free_udp_port, stop_service
+from sitl.replay import Player, ReplayResult, ScriptedAutopilot, finish, free_udp_port, run_online, stop_service
 from sitl.replay_source import ReplayInput, from_scenario
 
 pytestmark = [pytest.mark.e2e, pytest.mark.slow]
 
-# a short version of hover-jam15: 14 s to converge, 6 s outage, 8 s after (real time: ~30 s)
+# a short version of hover-jam15: 10 s to converge, 6 s outage, 6 s after (real time: ~25 s for the
+# direct-sensor run, ~6 s for the MAVLink reference run at 4x)
 SCENARIO = """
 name = "hover-direct"
 description = "short hover with a jamming outage, for the direct-sensor end-to-end test"
@@ -45,7 +46,7 @@ wander_m = 2.0
 wander_yaw_deg = 6.0
 [[segments]]
 kind = "hover"
-duration_s = 28.0
+duration_s = 22.0
 [imu]
 class = "mti"
 rate_hz = 100.0
@@ -53,7 +54,7 @@ rate_hz = 100.0
 class = "rt2"
 rate_hz = 20.0
 [[outages]]
-start_s = 14.0
+start_s = 10.0
 duration_s = 6.0
 profile = "silence"
 """
@@ -103,18 +104,43 @@ async def _fly(inp: ReplayInput, port: int, mti: MtiEmulator, nov: NovatelEmulat
     return proto
 
 
+def _service_cmd(port: int, d: Path, extra: list[str]) -> list[str]:
+    exe = Path(sys.executable).with_name("companion")
+    return [str(exe), "run", "--autopilot", f"udpin:127.0.0.1:{port}", "--record-dir", str(d), *extra]
+
+
 @pytest.fixture(scope="module")
-def flown(tmp_path_factory: pytest.TempPathFactory) -> tuple[ReplayResult, dict[str, object]]:
+def scenario_input(tmp_path_factory: pytest.TempPathFactory) -> ReplayInput:
+    d: Path = tmp_path_factory.mktemp("scenario")
+    (d / "hover-direct.toml").write_text(SCENARIO)
+    return from_scenario(str(d / "hover-direct.toml"), seed=2)
+
+
+@pytest.fixture(scope="module")
+def flown_mavlink(tmp_path_factory: pytest.TempPathFactory, scenario_input: ReplayInput) -> ReplayResult:
+    """The same flight with the sensors over MAVLink (the reference behaviour), at a 4x speed-up."""
+    d: Path = tmp_path_factory.mktemp("mavlink")
+    port = free_udp_port()
+    env = {**os.environ, "COMPANION_LOG_FORMAT": "json"}
+    with (d / "service.log").open("wb") as logf:
+        proc = subprocess.Popen(_service_cmd(port, d, []), stdout=logf, stderr=subprocess.STDOUT, env=env)
+        try:
+            res = asyncio.run(run_online(scenario_input, "127.0.0.1", port, speed=4.0, progress=False))
+        finally:
+            res.service_exit = stop_service(proc)
+    return res
+
+
+@pytest.fixture(scope="module")
+def flown(tmp_path_factory: pytest.TempPathFactory, scenario_input: ReplayInput) -> tuple[
+        ReplayResult, dict[str, object]]:  # fmt: skip
     """Fly the short scenario once through the real service process with direct sensors."""
     d: Path = tmp_path_factory.mktemp("direct")
-    (d / "hover-direct.toml").write_text(SCENARIO)
-    inp = from_scenario(str(d / "hover-direct.toml"), seed=2)
+    inp = scenario_input
     mti = MtiEmulator(inp.imu, inp.attitude)
     nov = NovatelEmulator(inp.gnss)
     port = free_udp_port()
-    exe = Path(sys.executable).with_name("companion")
-    cmd = [str(exe), "run", "--autopilot", f"udpin:127.0.0.1:{port}", "--record-dir", str(d),
-           "--imu", f"mti:{mti.path}:115200", "--gps", f"novatel:{nov.path}:115200"]  # fmt: skip
+    cmd = _service_cmd(port, d, ["--imu", f"mti:{mti.path}:115200", "--gps", f"novatel:{nov.path}:115200"])
     env = {**os.environ, "COMPANION_LOG_FORMAT": "json"}
     with (d / "service.log").open("wb") as logf:
         proc = subprocess.Popen(cmd, stdout=logf, stderr=subprocess.STDOUT, env=env)
@@ -167,6 +193,20 @@ class TestDirectSensors:
         assert o.max_gap_s < 0.3
         assert math.isfinite(o.h_rms_m) and o.h_rms_m < MAX_OUTAGE_H_RMS_M
         assert o.h_end_m < MAX_OUTAGE_H_END_M
+
+    def test_outage_as_with_mavlink_inputs(self, flown: tuple[ReplayResult, dict[str, object]],
+                                           flown_mavlink: ReplayResult) -> None:  # fmt: skip
+        """Through the outage the direct-sensor estimate behaves as the MAVLink-input one (same flight)."""
+        res, _ = flown
+        (o_direct,) = res.score.outages
+        (o_mav,) = flown_mavlink.score.outages
+        print(f"outage h RMS direct {o_direct.h_rms_m:.2f} m vs MAVLink {o_mav.h_rms_m:.2f} m; end "
+              f"{o_direct.h_end_m:.2f} vs {o_mav.h_end_m:.2f} m; normal {res.score.normal_h_rms_m:.2f} vs "
+              f"{flown_mavlink.score.normal_h_rms_m:.2f} m")  # fmt: skip
+        assert o_direct.h_rms_m < max(2.0 * o_mav.h_rms_m, o_mav.h_rms_m + 1.0)
+        assert o_direct.h_end_m < max(2.0 * o_mav.h_end_m, o_mav.h_end_m + 2.0)
+        assert res.score.normal_h_rms_m < max(2.0 * flown_mavlink.score.normal_h_rms_m, 0.5)
+        assert o_mav.max_gap_s < 0.3 and o_direct.max_gap_s < 0.3
 
     def test_service_exits_cleanly(self, flown: tuple[ReplayResult, dict[str, object]]) -> None:
         """SIGTERM stops the service with exit code 0."""
