@@ -229,7 +229,7 @@ SCHEMA: tuple[Key, ...] = (
         "send ODOMETRY (ArduPilot: LOCAL_FRD/BODY_FRD; PX4: LOCAL_NED/BODY_FRD)"),
     Key("output", "attitude_sigma_floor_rad", float, 0.01, "rad",
         "smallest attitude sigma written into the covariance (keeps it finite and positive)", 0, 3),
-    Key("output", "jump_reset_m", float, 5.0, "m",
+    Key("output", "jump_reset_m", float, 1.0, "m",
         "a position step larger than this between two estimates increments reset_counter", 0.1, 10000),
     # --- EKF source-set switching ------------------------------------------------------------
     Key("ekf_source", "switch", str, "auto", "",

@@ -73,7 +73,16 @@ from companion.params import ParamServer, ParamValue
 from companion.timebase import TimeMapper, UnixMapper
 from estimator.filter import FilterConfig, FilterFault, NavFilter
 from estimator.geodesy import Origin, fix_from_geodetic
-from estimator.types import AttitudeSample, FixType, FusionReport, GnssFix, GnssGeodetic, ImuSample, NavState
+from estimator.types import (
+    AttitudeSample,
+    FixType,
+    FusionReport,
+    GnssFix,
+    GnssGeodetic,
+    ImuSample,
+    Mode,
+    NavState,
+)
 
 Emit = Callable[[str, Any], None]
 
@@ -94,8 +103,12 @@ def filter_config_from(cfg: Config, base: FilterConfig | None = None) -> FilterC
     preset = cfg["filter.preset"]
     fc = base or (FilterConfig.paper() if preset == "paper" else FilterConfig.benchmark() if preset == "benchmark"
                   else FilterConfig())
-    changes: dict[str, object] = {"dop_threshold": float(cfg["outage.dop_threshold"]),
-                                  "lever_arm_body_m": (0.0, 0.0, 0.0)}  # the lever arm is applied by the service
+    # The filter's own eq. (25) switch uses the detector's threshold with no hysteresis, so that the filter
+    # is in its normal set exactly when the detector finds the DOP acceptable (the detector's recover_s is
+    # the hysteresis); a fix is then gated with its normal covariance while GNSS recovers. The lever arm
+    # is applied by the service (live-tunable), so the filter's is zero.
+    changes: dict[str, object] = {"dop_threshold": float(cfg["outage.dop_threshold"]), "dop_hysteresis": 0.0,
+                                  "lever_arm_body_m": (0.0, 0.0, 0.0)}
     for key, field_name in (
         ("filter.gnss_pos_h_noise_m", "gnss_pos_h_sigma_m"),
         ("filter.gnss_pos_v_noise_m", "gnss_pos_v_sigma_m"),
@@ -370,6 +383,7 @@ class Core:
         self.last_imu_us = s.t_us
         self.last_imu_host_us = host_us
         self.imu_count += 1
+        self._watchdog(host_us)
         if not self.imu_alive:
             self.imu_alive = True
             if self.imu_count > 1:
@@ -513,7 +527,10 @@ class Core:
                 continue
             if r.source == "gnss_pos":
                 self.last_nis = r.nis
-            if not (math.isfinite(r.nis) and r.nis <= self.gate(r.dim)):
+            if r.mode is Mode.OUTAGE:  # gated against the inflated outage set: no evidence of consistency
+                ok = False
+                worst = f"{r.source} computed in the filter's outage set"
+            elif not (math.isfinite(r.nis) and r.nis <= self.gate(r.dim)):
                 ok = False
                 worst = f"{r.source} NIS {r.nis:.1f} > {self.gate(r.dim):.1f}"
         return ok, worst
@@ -652,6 +669,8 @@ class Core:
     # -------------------------------------------------------------------- health transitions
     def _transition(self, tr: Transition) -> None:
         self.log.info("gnss_health", old=tr.old.value, new=tr.new.value, reason=tr.reason, t_us=tr.t_us)
+        if self.notifier is not None:
+            self.notifier.status(f"GNSS {tr.new.value}: {tr.reason}")
         f = self.filter
         if tr.old is tr.new:
             self.text("notice", f"Nav: {tr.reason}")
@@ -701,6 +720,10 @@ class Core:
         ts, tc = int(getattr(msg, "target_system", 0)), int(getattr(msg, "target_component", 0))
         if (ts, tc) != (0, 0) and (ts != self.enc.sysid or tc != self.enc.compid):
             return  # someone else's command
+        if msg.command in (mav2.MAV_CMD_SET_MESSAGE_INTERVAL, mav2.MAV_CMD_REQUEST_MESSAGE):
+            if msg.result != mav2.MAV_RESULT_ACCEPTED:
+                self.reject("command_refused", command=int(msg.command), result=int(msg.result))
+            return
         if msg.command != mav2.MAV_CMD_SET_EKF_SOURCE_SET or self._ekf_pending is None:
             return
         p = self._ekf_pending
@@ -732,6 +755,16 @@ class Core:
         self._send_ekf_source(host_us)
 
     # -------------------------------------------------------------------- outputs
+    def _watchdog(self, host_us: int) -> None:
+        """WATCHDOG=1 from the estimation path (IMU processing) or, while no IMU flows, from the ticker.
+
+        Both run on the event loop's one thread, so a wedged filter or loop stops both; waiting for an
+        autopilot (or a GPS fix at boot) is not a failure and keeps the watchdog fed.
+        """
+        if self.notifier is not None and host_us - self._last_watchdog_us > 500_000:
+            self._last_watchdog_us = host_us
+            self.notifier.watchdog()
+
     def _maybe_emit(self, t_us: int, host_us: int) -> None:
         if self._next_emit_us is None or t_us < self._next_emit_us or not self.imu_alive:
             return
@@ -764,9 +797,6 @@ class Core:
         for m in self.enc.estimate(st, self.reset_counter, out, quality):
             self.emit("autopilot", m)
         self.estimates_sent += 1
-        if self.notifier is not None and host_us - self._last_watchdog_us > 500_000:
-            self._last_watchdog_us = host_us
-            self.notifier.watchdog()
 
     # -------------------------------------------------------------------- periodic (host time)
     def tick(self, host_us: int) -> None:
@@ -780,6 +810,8 @@ class Core:
             self.imu_alive = False
             self.text("warning", "Nav: IMU stream stopped, estimates stopped")
             self._request_streams(host_us, force=True)
+        if not self.imu_alive:
+            self._watchdog(host_us)
         self._ekf_retry(host_us)
         if self.ap_sysid is not None:
             self._request_streams(host_us)
