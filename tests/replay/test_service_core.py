@@ -212,3 +212,40 @@ class TestQueue:
             q.put(i)
         assert len(q) == 4 and q.dropped == 6
         assert list(q._q) == [6, 7, 8, 9]
+
+
+class TestSystemdWatchdog:
+    """WATCHDOG=1 keeps coming while the service waits for an autopilot, and from the IMU path once it flows."""
+
+    def test_watchdog_while_waiting_and_running(self, tmp_path: Any) -> None:
+        """No autopilot for 3 s of host time: watchdog pings anyway; then IMU traffic pings it too."""
+        import socket
+
+        from companion.notify import Notifier
+
+        path = str(tmp_path / "n.sock")
+        sock = socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM)
+        sock.bind(path)
+        sock.setblocking(False)
+        b = Bench()
+        b.core.notifier = Notifier(path)
+
+        def drain() -> list[bytes]:
+            out = []
+            while True:
+                try:
+                    out.append(sock.recv(1024))
+                except BlockingIOError:
+                    return out
+
+        for _ in range(60):  # 3 s of ticks, nothing from the autopilot
+            b.host_us += 50_000
+            b.core.tick(b.host_us)
+        waiting = drain()
+        b.run(3.0)
+        running = drain()
+        b.core.notifier.close()
+        sock.close()
+        assert waiting.count(b"WATCHDOG=1") >= 5
+        assert running.count(b"WATCHDOG=1") >= 5
+        assert any(m.startswith(b"STATUS=") for m in running)
