@@ -88,14 +88,34 @@ def parse_spec(spec: str) -> tuple[str, str, int, dict[str, str]]:
     return kind, device, baud, options
 
 
+COMMON_RATES = ("imu_rate_hz", "attitude_rate_hz", "gps_rate_hz")
+
+
 def open_source(spec: str, *, on_sample: Callable[[object], None], log: Any = None, **options: Any) -> SensorSource:
-    """Build the source for ``spec`` (see the module docstring); nothing is opened until ``run()``."""
+    """Build the source for ``spec`` (see the module docstring); nothing is opened until ``run()``.
+
+    Keyword options are the source's own (``imu_hz``, ``pos_period_s``, ...; the spec's ``,key=value``
+    options win over them) plus three common ones every kind accepts and maps to its own, so a
+    caller can pass its configured rates to any source: ``imu_rate_hz`` and ``attitude_rate_hz``
+    (MTi output configuration), ``gps_rate_hz`` (NovAtel BESTPOS/BESTVEL period); NMEA ignores them.
+    """
     kind, device, baud, spec_opts = parse_spec(spec)
     if log is None:
         import structlog
 
         log = structlog.get_logger("companion.drivers")
-    opts: dict[str, Any] = {**spec_opts, **options}
+    rates = {k: float(options.pop(k)) for k in COMMON_RATES if options.get(k) is not None}
+    for k in COMMON_RATES:
+        options.pop(k, None)
+    mapped: dict[str, Any] = {}
+    if kind == "mti":
+        if "imu_rate_hz" in rates:
+            mapped["imu_hz"] = rates["imu_rate_hz"]
+        if "attitude_rate_hz" in rates:
+            mapped["att_hz"] = rates["attitude_rate_hz"]
+    elif kind == "novatel" and rates.get("gps_rate_hz", 0.0) > 0.0:
+        mapped["pos_period_s"] = mapped["vel_period_s"] = 1.0 / rates["gps_rate_hz"]
+    opts: dict[str, Any] = {**mapped, **options, **spec_opts}
     cls = {"mti": MtiSource, "novatel": NovatelSource, "nmea": NmeaSource}[kind]
     return cls(device, baud, on_sample=on_sample, log=log, options=opts)
 

@@ -285,6 +285,16 @@ class TestSpec:
         with pytest.raises(SpecError):
             parse_spec(spec)
 
+    def test_common_rates(self) -> None:
+        """The service's configured rates map onto each kind's options; the spec's options win."""
+        mti = open_source("mti:/dev/null,att_hz=50", on_sample=lambda s: None, imu_rate_hz=200.0,
+                          attitude_rate_hz=25.0, gps_rate_hz=10.0)  # fmt: skip
+        assert mti.options == {"imu_hz": 200.0, "att_hz": 50.0}
+        nov = open_source("novatel:/dev/null", on_sample=lambda s: None, imu_rate_hz=200.0, gps_rate_hz=20.0)
+        assert nov.options == {"pos_period_s": 0.05, "vel_period_s": 0.05}
+        nmea = open_source("nmea:/dev/null", on_sample=lambda s: None, gps_rate_hz=5.0, attitude_rate_hz=None)
+        assert nmea.options == {}
+
     def test_unknown_option(self) -> None:
         """An option the source does not know is refused at construction."""
         with pytest.raises(SpecError, match="unknown option"):
