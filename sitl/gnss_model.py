@@ -9,7 +9,8 @@ Around each outage window ``[start, end)`` (``Outage``) a degradation level ``rh
 rises smoothly over ``degrade_s`` before the start, is 1 during the window and falls over
 ``recovery_s`` after it. With ``rho`` the DOP moves from nominal toward ``dop_peak``, the noise
 grows in proportion to the DOP, the satellite count falls and the fix type steps down (RTK fixed ->
-float -> DGPS -> 3D). Inside the window, per ``profile``:
+float -> DGPS -> 3D) with the metre-level correlated error of those fallback solutions
+(``FALLBACK_SIGMA_H_M``), reported in h_acc/v_acc. Inside the window, per ``profile``:
 
 - ``repeat``: reports keep coming at the receiver rate, repeating the last known solution (position
   and velocity frozen, as the paper describes its logs), with fix type ``repeat_fix_type`` (1, no
@@ -69,6 +70,18 @@ def degradation(t_s: FloatArray, outages: tuple[Outage, ...]) -> tuple[FloatArra
     return rho, inside
 
 
+# horizontal 1-sigma (m) of the solution a receiver falls back to when RTK is lost, by fix type
+FALLBACK_SIGMA_H_M = {FixType.RTK_FLOAT: 0.3, FixType.DGPS: 0.7, FixType.FIX_3D: 1.5, FixType.FIX_2D: 2.5}
+FALLBACK_TAU_S = 15.0  # correlation time of the fallback solution's error
+
+
+def _fallback_sigma_h(cfg: GnssConfig, fix: FixType) -> float:
+    """Extra horizontal error of a degraded solution of an RTK-class receiver (0 when at its nominal fix)."""
+    if fix >= cfg.fix_type:
+        return 0.0
+    return FALLBACK_SIGMA_H_M.get(fix, 0.0) if cfg.fix_type >= FixType.RTK_FLOAT else 0.0
+
+
 def _fix_type(cfg: GnssConfig, rho: float) -> FixType:
     nominal = FixType(cfg.fix_type)
     if nominal >= FixType.RTK_FLOAT:
@@ -115,6 +128,12 @@ def simulate_gnss(
     vdop = hdop * (cfg.vdop / cfg.hdop) * wobble[1] / wobble[0]
     scale = hdop / cfg.hdop  # noise grows with the DOP
     err = (gm + white_p) * scale[:, None]
+    # an RTK receiver losing its fix falls back to float/DGPS/single solutions: metre-level error
+    fixes = [_fix_type(cfg, float(r)) for r in rho]
+    fallback = np.array([_fallback_sigma_h(cfg, fx) for fx in fixes])
+    if np.any(fallback > 0.0):
+        unit = gauss_markov(r_gm, n, dt, 1.0, FALLBACK_TAU_S) * np.array([1.0, 1.0, 1.5])
+        err += unit * fallback[:, None]
     # position jump at recovery: an offset that appears with the first fix after the window and decays
     for o in outages:
         if o.jump_m <= 0.0:
@@ -165,9 +184,10 @@ def simulate_gnss(
         states.append("recovering" if after_outage else ("degraded" if rho[k] > 1e-6 else "ok"))
         g = GnssGeodetic(
             t_us=stamp_us, lat_deg=math.degrees(lat), lon_deg=math.degrees(lon), alt_m=alt,
-            vel_ned_mps=vel_true[k] + vel_err[k], fix_type=_fix_type(cfg, float(rho[k])),
+            vel_ned_mps=vel_true[k] + vel_err[k], fix_type=fixes[k],
             hdop=round(float(hdop[k]), 2), vdop=round(float(vdop[k]), 2),
-            h_acc_m=cfg.acc_scale * sig_h * float(scale[k]), v_acc_m=cfg.acc_scale * sig_v * float(scale[k]),
+            h_acc_m=cfg.acc_scale * math.hypot(sig_h * float(scale[k]), fallback[k]),
+            v_acc_m=cfg.acc_scale * math.hypot(sig_v * float(scale[k]), 1.5 * fallback[k]),
             vel_acc_mps=cfg.acc_scale * cfg.vel_white_h_mps * float(scale[k]), num_sats=int(sats[k]),
             age_s=cfg.latency_s)
         reports.append(g)

@@ -129,12 +129,27 @@ class TestOutageProfiles:
         hdop = np.array([g.hdop for g in after[:100]])
         assert hdop[0] > 5.0 and hdop[-1] < 1.0
         assert np.all(np.diff(hdop) <= 0.02)
-        err = _pos_err(f, after[:400])
-        h = np.linalg.norm(err[:, :2], axis=1)
-        assert h[0] == pytest.approx(3.0, abs=0.4)
-        assert h[199] == pytest.approx(3.0 * np.exp(-10.0 / 4.0), abs=0.05)  # decays with jump_tau_s
-        assert h[-1] < 0.08  # 20 s later it is gone
+        # the jump is what the same receiver (same seed) reports in addition to its no-jump error
+        _, _, plain = _split(_flight("repeat"))
+        jump = _pos_err(f, after[:400]) - _pos_err(f, plain[:400])
+        h = np.linalg.norm(jump[:, :2], axis=1)
+        assert h[0] == pytest.approx(3.0, abs=1e-6)
+        assert h[200] == pytest.approx(3.0 * np.exp(-10.0 / 4.0), abs=1e-3)  # decays with jump_tau_s
+        assert np.abs(jump[:, 2]).max() < 1e-6
         assert after[0].fix_type == FixType.FIX_3D and after[-1].fix_type == FixType.RTK_FIXED
+
+    def test_lost_rtk_falls_back_to_metre_level_solutions(self) -> None:
+        """While RTK is lost (float/DGPS/3D) the error is metre-level and h_acc says so."""
+        errs, accs = [], []
+        for seed in range(1, 7):
+            f = _flight("repeat", seed=seed)
+            start, end = f.outages[0]
+            fallback = [g for g in f.gnss if start - 1_000_000 <= g.t_us < start or end <= g.t_us < end + 1_000_000]
+            assert {g.fix_type for g in fallback} == {FixType.FIX_3D}
+            errs.append(_pos_err(f, fallback)[:, 0])
+            accs += [g.h_acc_m for g in fallback]
+        assert 0.7 < float(np.std(np.concatenate(errs))) < 3.0
+        assert 1.5 < float(np.median(accs)) < 3.0
 
     def test_shipped_scenarios_use_the_profiles(self) -> None:
         """The shipped 60 s scenarios cover 'repeat' with a recovery jump and 'silence'."""
