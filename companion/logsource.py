@@ -26,9 +26,12 @@ that analyses stay vectorised; ``log.imu`` and ``log.attitude`` build the sample
 
 from __future__ import annotations
 
+import contextlib
 import csv
+import io
 import math
 import re
+import warnings
 from collections.abc import Iterable, Iterator
 from dataclasses import dataclass, field
 from functools import cached_property
@@ -187,6 +190,8 @@ def _nan_if(value: float, unknown: float) -> float:
 
 def _finite_rows(*arrays: FloatArray) -> np.ndarray[Any, np.dtype[np.bool_]]:
     ok = np.ones(len(arrays[0]), dtype=bool)
+    if not len(ok):
+        return ok
     for a in arrays:
         ok &= np.all(np.isfinite(a.reshape(len(a), -1)), axis=1)
     return ok
@@ -268,6 +273,8 @@ def _assemble(
     else:
         att_t_us = np.zeros(0, dtype=np.int64)
         att_q = np.zeros((0, 4))
+    if not len(imu_t_us) and not gnss:
+        raise LogError(f"{p}: no usable IMU or GPS records (rejected: {rejected or 'none'})")
     window_us, static_us = _windows_for(_log_key(p))
     if origin is None:
         origin = _first_3d_fix_origin(gnss, window_us)
@@ -310,16 +317,30 @@ def _vel_from_course(speed_mps: float, course_deg: float, down_mps: float) -> Fl
 
 
 def _read_dataflash(p: Path) -> LogData:
-    from pymavlink import mavutil
+    from pymavlink import DFReader
 
+    # constructed in two steps so that a constructor failing half-way still has its file closed
+    mlog = DFReader.DFReader_binary.__new__(DFReader.DFReader_binary)
     try:
-        mlog = mavutil.mavlink_connection(str(p))
+        with contextlib.redirect_stdout(io.StringIO()):  # its scan prints damaged records; we count them later
+            mlog.__init__(str(p), zero_time_base=False)
     except Exception as exc:  # pymavlink raises bare Exceptions on garbage headers
+        _close_dataflash(mlog)
         raise LogError(f"{p}: not a readable DataFlash log: {exc}") from exc
     try:
         return _dataflash_from(p, mlog)
     finally:
-        mlog.close()
+        _close_dataflash(mlog)
+
+
+def _close_dataflash(mlog: Any) -> None:
+    """Close DFReader's mmap and file; its close() raises BufferError while a record still views the map."""
+    for name in ("data_map", "filehandle"):
+        handle = getattr(mlog, name, None)
+        if handle is None:
+            continue
+        with contextlib.suppress(BufferError):  # the mmap goes with its last view; the file is closed next
+            handle.close()
 
 
 def _dataflash_from(p: Path, mlog: Any) -> LogData:
@@ -333,9 +354,11 @@ def _dataflash_from(p: Path, mlog: Any) -> LogData:
     last_imu_us = -1
     wanted = ["IMU", "ATT", "GPS", "UBX3", "GPA", "MSG"]
     firmware = ""
+    chatter = io.StringIO()  # DFReader prints "bad msg at offset ..." for each damaged record
     while True:
         try:
-            msg = mlog.recv_match(type=wanted)
+            with contextlib.redirect_stdout(chatter):
+                msg = mlog.recv_match(type=wanted)
         except Exception as exc:  # a corrupt record: stop here, keep what was read
             rejected["unparsable_tail"] = 1
             notes.append(f"stopped at an unparsable record: {exc}")
@@ -344,43 +367,52 @@ def _dataflash_from(p: Path, mlog: Any) -> LogData:
             break
         kind = msg.get_type()
         counts[kind] = counts.get(kind, 0) + 1
-        d = msg.to_dict()
-        if kind == "IMU":
-            if int(d.get("I", 0)) != 0:
-                continue
-            t_us = _df_time_us(d)
-            last_imu_us = t_us
-            imu_rows.append((t_us, d["AccX"], d["AccY"], d["AccZ"], d["GyrX"], d["GyrY"], d["GyrZ"]))
-        elif kind == "ATT":
-            att_rows.append((_df_time_us(d), d["Roll"], d["Pitch"], d["Yaw"]))
-        elif kind == "GPS":
-            if int(d.get("I", 0)) != 0:
-                continue
-            if "T" in d:  # Copter 3.3: TimeMS is GPS-week time; T is the boot ms of arrival
-                t_us, key_us = int(d["T"]) * 1000, int(d["T"]) * 1000
-            elif "TimeUS" in d:
-                t_us = key_us = int(d["TimeUS"])
-            else:  # no boot time at all: time it by the preceding IMU record (SOURCES.md)
-                t_us, key_us = last_imu_us, -1
-            gps_rows.append({"t_us": t_us, "key_us": key_us, **d})
-        elif kind == "UBX3":
-            acc_by_key[(int(d["TimeMS"]) * 1000, int(d.get("Instance", 0)))] = (
-                float(d["hAcc"]),
-                float(d["vAcc"]),
-                float(d["sAcc"]),
-                NAN,
-            )
-        elif kind == "GPA":
-            acc_by_key[(int(d["TimeUS"]), int(d.get("I", 0)))] = (
-                float(d["HAcc"]),
-                float(d["VAcc"]),
-                float(d["SAcc"]),
-                _df_dop(d.get("VDop", NAN)),
-            )
-        elif kind == "MSG" and not firmware and str(d.get("Message", "")).startswith(("APM:", "ArduCopter", "Ardu")):
-            firmware = str(d["Message"])
+        try:
+            with contextlib.redirect_stdout(chatter):
+                d = msg.to_dict()
+            if kind == "IMU":
+                if int(d.get("I", 0)) != 0:
+                    continue
+                t_us = _df_time_us(d)
+                last_imu_us = t_us
+                imu_rows.append((t_us, *(float(d[k]) for k in ("AccX", "AccY", "AccZ", "GyrX", "GyrY", "GyrZ"))))
+            elif kind == "ATT":
+                att_rows.append((_df_time_us(d), float(d["Roll"]), float(d["Pitch"]), float(d["Yaw"])))
+            elif kind == "GPS":
+                if int(d.get("I", 0)) != 0:
+                    continue
+                if "T" in d:  # Copter 3.3: TimeMS is GPS-week time; T is the boot ms of arrival
+                    t_us, key_us = int(d["T"]) * 1000, int(d["T"]) * 1000
+                elif "TimeUS" in d:
+                    t_us = key_us = int(d["TimeUS"])
+                else:  # no boot time at all: time it by the preceding IMU record (SOURCES.md)
+                    t_us, key_us = last_imu_us, -1
+                gps_rows.append({"t_us": t_us, "key_us": key_us, **d})
+            elif kind == "UBX3":
+                acc_by_key[(int(d["TimeMS"]) * 1000, int(d.get("Instance", 0)))] = (
+                    float(d["hAcc"]),
+                    float(d["vAcc"]),
+                    float(d["sAcc"]),
+                    NAN,
+                )
+            elif kind == "GPA":
+                acc_by_key[(int(d["TimeUS"]), int(d.get("I", 0)))] = (
+                    float(d["HAcc"]),
+                    float(d["VAcc"]),
+                    float(d["SAcc"]),
+                    _df_dop(d.get("VDop", NAN)),
+                )
+            elif (
+                kind == "MSG" and not firmware and str(d.get("Message", "")).startswith(("APM:", "ArduCopter", "Ardu"))
+            ):
+                firmware = str(d["Message"])
+        except (KeyError, TypeError, ValueError, OverflowError):  # a record of a damaged format
+            rejected[f"{kind.lower()}_malformed"] = rejected.get(f"{kind.lower()}_malformed", 0) + 1
+    bad = chatter.getvalue().count("bad msg")
+    if bad:
+        rejected["bad_records"] = bad
     if not imu_rows and not gps_rows:
-        raise LogError(f"{p}: no IMU or GPS records in this DataFlash log")
+        raise LogError(f"{p}: no IMU or GPS records in this DataFlash log (rejected: {rejected or 'none'})")
     if firmware:
         notes.append(f"firmware: {firmware}")
     # the receiver's accuracy record for the same solution: same instance, logged within 20 ms
@@ -393,27 +425,15 @@ def _dataflash_from(p: Path, mlog: Any) -> LogData:
         if d["t_us"] < 0:
             rejected["gps_before_imu"] = rejected.get("gps_before_imu", 0) + 1
             continue
-        h_acc, v_acc, s_acc, vdop = _nearest_accuracy(acc_times_us, acc_values, d["key_us"])
-        lat, lon, alt = float(d["Lat"]), float(d["Lng"]), float(d["Alt"])
-        if not (math.isfinite(lat) and math.isfinite(lon) and math.isfinite(alt)):
+        try:
+            g = _df_gnss(d, _nearest_accuracy(acc_times_us, acc_values, d["key_us"]))
+        except (KeyError, TypeError, ValueError, OverflowError):
+            rejected["gps_malformed"] = rejected.get("gps_malformed", 0) + 1
+            continue
+        if not (math.isfinite(g.lat_deg) and math.isfinite(g.lon_deg) and math.isfinite(g.alt_m)):
             rejected["gps_non_finite"] = rejected.get("gps_non_finite", 0) + 1
             continue
-        gnss.append(
-            GnssGeodetic(
-                t_us=int(d["t_us"]),
-                lat_deg=lat,
-                lon_deg=lon,
-                alt_m=alt,
-                vel_ned_mps=_vel_from_course(float(d["Spd"]), float(d["GCrs"]), float(d.get("VZ", NAN))),
-                fix_type=_fix_type(d["Status"]),
-                hdop=_df_dop(d.get("HDop", NAN)),
-                vdop=vdop,
-                h_acc_m=h_acc,
-                v_acc_m=v_acc,
-                vel_acc_mps=s_acc,
-                num_sats=int(d.get("NSats", -1)),
-            )
-        )
+        gnss.append(g)
     att_q = None
     att_t: list[int] = []
     if att_rows:
@@ -424,6 +444,24 @@ def _dataflash_from(p: Path, mlog: Any) -> LogData:
         p, "bin", imu_rows, att_t, att_q, gnss,
         origin=None, autopilot="ardupilot", counts=counts, rejected=rejected, notes=notes,
     )  # fmt: skip
+
+
+def _df_gnss(d: dict[str, Any], accuracy: tuple[float, float, float, float]) -> GnssGeodetic:
+    h_acc, v_acc, s_acc, vdop = accuracy
+    return GnssGeodetic(
+        t_us=int(d["t_us"]),
+        lat_deg=float(d["Lat"]),
+        lon_deg=float(d["Lng"]),
+        alt_m=float(d["Alt"]),
+        vel_ned_mps=_vel_from_course(float(d["Spd"]), float(d["GCrs"]), float(d.get("VZ", NAN))),
+        fix_type=_fix_type(d["Status"]),
+        hdop=_df_dop(d.get("HDop", NAN)),
+        vdop=vdop,
+        h_acc_m=h_acc,
+        v_acc_m=v_acc,
+        vel_acc_mps=s_acc,
+        num_sats=int(d.get("NSats", -1)),
+    )
 
 
 def _nearest_accuracy(
@@ -641,8 +679,9 @@ def _read_ulg(p: Path) -> LogData:
     from pyulog import ULog
 
     try:
-        ulog = ULog(str(p), list(_PX4_TOPICS))
-    except Exception as exc:
+        with p.open("rb") as fh:  # our handle: pyulog leaves its own open when it raises
+            ulog = ULog(fh, list(_PX4_TOPICS))
+    except Exception as exc:  # pyulog raises bare Exceptions (bad magic, short header, ...)
         raise LogError(f"{p}: not a readable ULog file: {exc}") from exc
     topics: Topics = {}
     for d in ulog.data_list:
@@ -668,14 +707,16 @@ def _read_px4_csv_folder(folder: Path, prefix: str) -> LogData:
 
 
 def _read_csv_columns(f: Path) -> dict[str, FloatArray]:
-    with f.open(newline="") as fh:
-        header = next(csv.reader(fh), None)
-        if not header:
-            raise LogError(f"{f}: empty CSV")
-        try:
-            data = np.loadtxt(fh, delimiter=",", dtype=np.float64, ndmin=2)
-        except ValueError as exc:
-            raise LogError(f"{f}: not a numeric CSV: {exc}") from exc
+    try:
+        with f.open(newline="", encoding="utf-8") as fh:
+            header = next(csv.reader(fh), None)
+            if not header:
+                raise LogError(f"{f}: empty CSV")
+            with warnings.catch_warnings():  # "input contained no data": an empty table is handled below
+                warnings.simplefilter("ignore", UserWarning)
+                data = np.loadtxt(fh, delimiter=",", dtype=np.float64, ndmin=2)
+    except (ValueError, csv.Error) as exc:  # UnicodeDecodeError is a ValueError
+        raise LogError(f"{f}: not a numeric CSV with one header line: {exc}") from exc
     if data.size == 0:
         data = np.zeros((0, len(header)))
     if data.shape[1] != len(header):
