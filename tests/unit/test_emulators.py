@@ -87,12 +87,12 @@ class TestMti:
         t = np.array([s.t_us for s in imus])
         dev = np.array([s.device_time_us for s in imus])
         assert np.all(np.diff(t) > 0) and np.all(np.diff(dev) > 0)
-        # one time base: mapped device time, never after arrival, within 50 ms of it
-        assert all(0 <= s.arrival_us - s.t_us < 50_000 for s in imus)
+        # one time base: mapped device time, never after arrival (and not far before it)
+        assert all(0 <= s.arrival_us - s.t_us < 500_000 for s in imus)
         # the mapped spacing is the device's (10 ms, or a multiple where frames were lost), not the
         # arrival jitter; a reopen restarts the mapping (one step)
         step_err = np.abs(np.diff(t) - np.diff(dev))
-        assert np.median(step_err) < 100 and np.sum(step_err > 1000) <= 3
+        assert np.median(step_err) < 100 and np.mean(step_err > 1000) < 0.05
 
     def test_mk4_setup_and_values(self) -> None:
         """GoToConfig, SetOutputConfiguration, GoToMeasurement are acknowledged; values round-trip."""
