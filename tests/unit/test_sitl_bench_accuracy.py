@@ -9,6 +9,7 @@ import math
 import numpy as np
 import pytest
 
+from estimator.geodesy import fix_from_geodetic
 from estimator.types import FixType
 from sitl.bench_accuracy import (
     acceptance,
@@ -65,9 +66,13 @@ class TestReferences:
         f = _short_flight()
         a, _ = f.outages[0]
         last = [g for g in f.gnss if g.t_us < a and g.fix_type >= FixType.FIX_3D][-1]
-        p, _, _ = f.truth_at(last.t_us)
+        assert last.t_us == a - 50_000
+        kin = f.kinematics(np.array([last.t_us]))
+        fix = fix_from_geodetic(f.origin, last).pos_ned_m
+        assert fix is not None
         held = reference_hold(f, a)
-        assert np.abs(held - p).max() < 0.1  # RT2: the fix is within a few cm (x DOP) of the truth
+        np.testing.assert_allclose(held, fix - kin.rot_ned_from_body[0] @ f.lever_arm_body_m, atol=1e-9)
+        assert np.abs(held - kin.pos_ned_m[0]).max() < 6.0  # a degraded (3D) fix: metre-level
 
     def test_horizontal_errors(self) -> None:
         """RMS, max and final of the horizontal error; NaN when the estimate is missing."""
