@@ -500,16 +500,7 @@ def _read_tlog(p: Path) -> LogData:
     if fast is not None:
         return _tlog_from(p, iter(fast), notes)
     # something did not frame or failed its CRC: pymavlink's robust parser resynchronises and counts
-    from pymavlink import mavutil
-
-    try:
-        mlog = mavutil.mavlink_connection(str(p), robust_parsing=True)
-    except Exception as exc:
-        raise LogError(f"{p}: cannot open as a telemetry log: {exc}") from exc
-    try:
-        return _tlog_from(p, _tlog_records_robust(mlog, notes), notes)
-    finally:
-        mlog.close()
+    return _tlog_from(p, _tlog_records_robust(data, notes), notes)
 
 
 def _tlog_records_fast(data: bytes) -> list[tuple[Any, float]] | None:
@@ -545,16 +536,50 @@ def _tlog_records_fast(data: bytes) -> list[tuple[Any, float]] | None:
     return out
 
 
-def _tlog_records_robust(mlog: Any, notes: list[str]) -> Iterator[tuple[Any, float]]:
+def _tlog_records_robust(data: bytes, notes: list[str]) -> Iterator[tuple[Any, float]]:
+    """pymavlink's ``mavlogfile`` reading loop on bytes in memory (no file handle to leak).
+
+    For each record: read the 8-byte time stamp (after a BAD_DATA, scan forward byte by byte for one
+    within 3 days of the last good one, as mavlogfile does), then feed ``bytes_needed()`` bytes to a
+    robust ``MAVLink.parse_char`` until it returns a message or BAD_DATA.
+    """
+    from pymavlink.dialects.v20 import ardupilotmega as mavlink
+
+    mav = mavlink.MAVLink(None)
+    mav.robust_parsing = True
+    f = io.BytesIO(data)
+    last_good_us: float | None = None
+    last_bad = False
     while True:
-        try:
-            msg = mlog.recv_msg()
-        except Exception as exc:
-            notes.append(f"stopped at an unreadable record: {exc}")
+        tbuf = f.read(8)
+        if len(tbuf) != 8:
             return
-        if msg is None:
-            return
-        yield msg, float(getattr(msg, "_timestamp", NAN)) * 1e6
+        t_us = float(int.from_bytes(tbuf, "big"))
+        if last_bad and last_good_us is not None and abs(t_us - last_good_us) > _RESYNC_US:
+            while abs(t_us - last_good_us) > _RESYNC_US:
+                c = f.read(1)
+                if not c:
+                    break
+                tbuf = tbuf[1:] + c
+                t_us = float(int.from_bytes(tbuf, "big"))
+        while True:
+            chunk = f.read(mav.bytes_needed())
+            try:
+                msg = mav.parse_char(chunk)
+            except Exception as exc:  # robust parsing returns BAD_DATA; anything else ends the file
+                notes.append(f"stopped at an unreadable record: {exc}")
+                return
+            if msg is not None:
+                last_bad = msg.get_type() == "BAD_DATA"
+                if not last_bad:
+                    last_good_us = t_us
+                yield msg, t_us
+                break
+            if not chunk:
+                return
+
+
+_RESYNC_US = 3 * 24 * 3600 * 1e6  # mavlogfile's limit on a time-stamp jump after bad data
 
 
 def _tlog_from(p: Path, records: Iterator[tuple[Any, float]], notes: list[str]) -> LogData:

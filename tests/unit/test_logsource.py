@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import functools
+import io
 import math
 import struct
 from pathlib import Path
@@ -107,18 +108,28 @@ class TestRealLogs:
         assert b.window_us == (85_000_000, 215_000_000) and b.static_window_us is not None
 
     def test_fast_tlog_path_equals_pymavlink_mavlogfile(self) -> None:
-        """The header-framed fast reader gives exactly what pymavlink's robust mavlogfile gives."""
+        """The header-framed fast reader and the robust loop agree; the loop matches pymavlink's mavlogfile."""
         from pymavlink import mavutil
 
         from companion import logsource
 
         path = DATA / "tlog" / "inertialnav-quad-f450-2015-gpsglitch.tlog"
         fast = _read_cached(path)
-        mlog = mavutil.mavlink_connection(str(path), robust_parsing=True)
+        slow = logsource._tlog_from(path, logsource._tlog_records_robust(path.read_bytes(), []), [])
+        # and the robust loop yields what pymavlink's own mavlogfile yields, record time included
+        mlog = mavutil.mavlogfile(str(path), robust_parsing=True)
         try:
-            slow = logsource._tlog_from(path, logsource._tlog_records_robust(mlog, []), [])
+            ours = list(logsource._tlog_records_robust(path.read_bytes()[:200_000], []))
+            theirs = []
+            with open(path, "rb") as fh:
+                small = fh.read(200_000)
+            mlog.f.close()
+            mlog.f = io.BytesIO(small)
+            while (m := mlog.recv_msg()) is not None:
+                theirs.append((m.get_type(), round(m._timestamp * 1e6)))
         finally:
             mlog.close()
+        assert [(m.get_type(), round(t)) for m, t in ours] == theirs
         assert fast.counts == slow.counts
         assert np.array_equal(fast.imu_t_us, slow.imu_t_us)
         assert np.array_equal(fast.imu_acc_body_mps2, slow.imu_acc_body_mps2)
