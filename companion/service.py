@@ -193,6 +193,7 @@ class Core:
         self._next_stats_us = 0
         self._last_watchdog_us = 0
         self._imu_back_run = 0
+        self._imu_dt_us = 0.0  # smoothed IMU interval (sensor time), for counting lost samples
         self.host_us = 0  # the latest host time the core was given (it never reads a clock itself)
         cfg.on_change(self._config_changed)
 
@@ -380,6 +381,11 @@ class Core:
                 return
         self._imu_back_run = 0
         gap_us = 0 if self.last_imu_us is None else s.t_us - self.last_imu_us
+        if gap_us > 0:
+            if self._imu_dt_us > 0 and gap_us > 1.8 * self._imu_dt_us:
+                self.counters["imu_gap"] += 1  # samples lost on the way (or the autopilot skipped some)
+            else:
+                self._imu_dt_us = gap_us if self._imu_dt_us <= 0 else 0.95 * self._imu_dt_us + 0.05 * gap_us
         self.last_imu_us = s.t_us
         self.last_imu_host_us = host_us
         self.imu_count += 1

@@ -7,9 +7,12 @@ measures, printing the figures:
 - latency: wall time from sending an IMU message to receiving the VISION_POSITION_ESTIMATE stamped with
   that sample's time (p50 / p99 / max), at 100 Hz and 400 Hz input, in real time;
 - CPU: the service process's user+system CPU as % of one core during the 100 Hz real-time run;
-- throughput: the highest replay speed-up of a 100 Hz stream at which every estimate still comes out
-  (output at the IMU rate, so each IMU sample must produce one) and the service does not fall behind
-  (the last estimate arrives within 0.5 s of the last IMU message).
+- throughput: the highest replay speed-up of a 100 Hz stream (default configuration, 30 Hz estimates)
+  at which no IMU sample is lost (the service's own ``imu_gap`` and queue-drop counters, read from its
+  ``service_stop`` log line, stay 0), the estimates keep their rate in sensor time and the service does not
+  fall behind (the last estimate arrives within 0.5 s of the last IMU message);
+- a baseline: p50/p99 round trip of a trivial UDP echo process, to read the latency figures against the
+  machine's own scheduling noise (the load average is printed too).
 
 Goals (issue 4): p99 < 2 ms at 100 Hz; 400 Hz sustained; 10x replay without drops; < 10 % CPU at 100 Hz.
 """
@@ -175,7 +178,72 @@ async def _run(rate_hz: float, duration_s: float, speed: float, sets: list[str],
             proc.kill()
             proc.wait()
     cpu_pid_box.append(proc.pid)
+    out.update(_service_stop_counters(tmp / f"service-{rate_hz:g}-{speed:g}.log"))
     return out
+
+
+def _service_stop_counters(log_path: Path) -> dict[str, float]:
+    """The service's own counters from its last log line (``service_stop``): queue drops, IMU gaps."""
+    import json
+
+    found: dict[str, float] = {"queue_dropped": math.nan, "imu_gap": math.nan}
+    for line in log_path.read_text(errors="replace").splitlines():
+        try:
+            rec = json.loads(line)
+        except ValueError:
+            continue
+        if rec.get("event") == "service_stop":
+            found = {"queue_dropped": float(rec.get("dropped", 0)), "imu_gap": float(rec.get("imu_gap", 0))}
+    return found
+
+
+async def _echo_baseline(seconds: float, rate_hz: float) -> tuple[float, float]:
+    """p50/p99 round trip (ms) of a trivial UDP echo process: the machine's own scheduling noise."""
+    port = _free_port()
+    code = (
+        "import socket\n"
+        "s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)\n"
+        f"s.bind(('127.0.0.1', {port}))\n"
+        "while True:\n"
+        "    d, a = s.recvfrom(2048)\n"
+        "    if d == b'quit': break\n"
+        "    s.sendto(d, a)\n"
+    )
+    proc = subprocess.Popen([sys.executable, "-c", code])
+    loop = asyncio.get_running_loop()
+    sent: dict[int, float] = {}
+    rtt: list[float] = []
+
+    class P(asyncio.DatagramProtocol):
+        def datagram_received(self, data: bytes, addr: Any) -> None:
+            k = int.from_bytes(data[:8], "little")
+            if k in sent:
+                rtt.append((time.perf_counter() - sent[k]) * 1e3)
+
+        def error_received(self, exc: Exception) -> None:
+            pass
+
+    tr, _ = await loop.create_datagram_endpoint(P, remote_addr=("127.0.0.1", port))
+    await asyncio.sleep(0.5)
+    n = int(seconds * rate_hz)
+    t0 = time.perf_counter()
+    for k in range(n):
+        while time.perf_counter() < t0 + k / rate_hz:
+            await asyncio.sleep(0.0005)
+        sent[k] = time.perf_counter()
+        tr.sendto(k.to_bytes(8, "little") + bytes(52))
+    await asyncio.sleep(0.3)
+    tr.sendto(b"quit")
+    tr.close()
+    try:
+        proc.wait(2)
+    except subprocess.TimeoutExpired:
+        proc.kill()
+        proc.wait()
+    rtt.sort()
+    if not rtt:
+        return math.nan, math.nan
+    return rtt[len(rtt) // 2], rtt[min(len(rtt) - 1, int(len(rtt) * 0.99))]
 
 
 def run(args: argparse.Namespace) -> int:
@@ -194,15 +262,20 @@ def run(args: argparse.Namespace) -> int:
         cpu = f"{r['cpu_pct']:7.1f}" if "cpu_pct" in r else "      -"
         print(f"{rate:>7.0f} Hz {r.get('p50_ms', math.nan):8.3f} {r.get('p99_ms', math.nan):8.3f} "
               f"{r.get('max_ms', math.nan):8.2f} {cpu} {int(r['estimates']):>10}")
+    p50e, p99e = asyncio.run(_echo_baseline(min(secs, 5.0), 100.0))
+    print(f"{'UDP echo':>10} {p50e:8.3f} {p99e:8.3f}   (a trivial echo process: this machine's own noise)")
+    print(f"load average: {os.getloadavg()[0]:.2f} on {os.cpu_count()} cores")
     print()
-    print("replay of a 100 Hz stream, estimates at the IMU rate (every sample must produce one)")
-    print(f"{'speed-up':>9} {'estimates':>10} {'expected':>9} {'behind s':>9} {'p99 ms':>8}  verdict")
+    print("replay of a 100 Hz stream at the default configuration (30 Hz estimates)")
+    print(f"{'speed-up':>9} {'estimates':>10} {'expected':>9} {'IMU gaps':>9} {'q drops':>8} {'behind s':>9}  verdict")
     best = 0.0
     for sp in speeds:
-        r = asyncio.run(_run(100.0, replay_s, sp, ["output.rate_hz=100", "link.queue_size=100000"], box, tmp))
-        ok = r["estimates"] >= r["expected"] and r["behind_s"] < 0.5
-        print(f"{sp:>8.0f}x {int(r['estimates']):>10} {int(r['expected']):>9} {r['behind_s']:>9.3f} "
-              f"{r.get('p99_ms', math.nan):8.2f}  {'sustained' if ok else 'falls behind / drops'}")
+        r = asyncio.run(_run(100.0, replay_s, sp, [], box, tmp))
+        expected = 30.0 * replay_s
+        ok = (r["estimates"] >= 0.97 * expected and r["behind_s"] < 0.5 and r["imu_gap"] == 0
+              and r["queue_dropped"] == 0)
+        print(f"{sp:>8.0f}x {int(r['estimates']):>10} {int(expected):>9} {r['imu_gap']:>9.0f} "
+              f"{r['queue_dropped']:>8.0f} {r['behind_s']:>9.3f}  {'sustained' if ok else 'falls behind / drops'}")
         if not ok:
             break
         best = sp
