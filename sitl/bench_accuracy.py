@@ -415,10 +415,17 @@ def figures(results: list[dict[str, Any]], out: Path) -> list[Path]:
                 ax.grid(True, alpha=0.3)
                 if row == 1:
                     ax.set_xlabel("flight time (s)")
-                span = np.nanmax(truth[win]) - np.nanmin(truth[win])
-                mid = 0.5 * (np.nanmax(truth[win]) + np.nanmin(truth[win]))
-                half = max(span, 2.0 if row == 0 else 1.0) * 0.9
-                ax.set_ylim(mid - half, mid + half)
+                # limits: the truth and the estimates (not the far-off "zeros" reports), padded
+                lo_y, hi_y = float(np.nanmin(truth[win])), float(np.nanmax(truth[win]))
+                for name in ("benchmark [12]", "PPS+AWNB", "default"):
+                    if name in r["series"]:
+                        t_us, pos, vel, _ = r["series"][name]
+                        y = (pos if row == 0 else vel)[(t_us >= lo) & (t_us <= hi), ax_i]
+                        y = y[np.isfinite(y) & (np.abs(y - 0.5 * (lo_y + hi_y)) < 500.0)]
+                        if y.size:
+                            lo_y, hi_y = min(lo_y, float(y.min())), max(hi_y, float(y.max()))
+                pad = max(0.08 * (hi_y - lo_y), 0.5 if row == 0 else 0.2)
+                ax.set_ylim(lo_y - pad, hi_y + pad)
         axes[0, 0].legend(loc="best", fontsize=7)
         fig.suptitle(f"{r['scenario']} seed {r['seed']}: estimates through the GNSS outage (shaded), cf. Fig. 11")
         fig.tight_layout()
