@@ -1,8 +1,9 @@
 """``sitl bench parsers``: device parser throughput vs each device's maximum output rate (goal >= 50x).
 
 For each parser a byte stream of realistic frames is built once (the emulators' encoders), then fed
-to a fresh parser in 4 KiB reads (what the serial transport hands over), timed with
-``time.perf_counter`` on one core; the best of ``--repeat`` runs is reported. The goal is judged
+to a fresh parser in 4 KiB reads (what the serial transport hands over), timed in CPU time of the
+process (``time.process_time``: the core's time actually spent parsing, so that other work on a
+shared machine does not count); the best of ``--repeat`` runs is reported. The goal is judged
 on the "decode" rows (the parsers); the other rows are printed for information. "decode" counts frames
 out of ``feed`` (framing, checksum, field decoding into frozen dataclasses); "+samples" runs the
 real source's receive path (``SensorSource._on_data``: parser, conversion into the
@@ -115,10 +116,10 @@ def _time(data: bytes, make: Callable[[], Any], chunk: int, repeat: int) -> tupl
     for _ in range(repeat):
         p = make()
         frames = 0
-        t0 = time.perf_counter()
+        t0 = time.process_time()
         for i in range(0, len(data), chunk):
             frames += len(p.feed(data[i : i + chunk]))
-        best = min(best, time.perf_counter() - t0)
+        best = min(best, time.process_time() - t0)
     return frames / best if best > 0 else float("inf"), frames
 
 
@@ -132,19 +133,19 @@ def _time_source(data: bytes, kind: str, chunk: int, repeat: int) -> tuple[float
     frames = 0
     for _ in range(repeat):
         src = open_source(f"{kind}:/dev/null:115200", on_sample=lambda s: None, log=structlog.get_logger("bench"))
-        t0 = time.perf_counter()
+        t0 = time.process_time()
         arrival = 1_000_000
         for i in range(0, len(data), chunk):
             arrival += 10_000
             src._on_data(data[i : i + chunk], arrival)
-        best = min(best, time.perf_counter() - t0)
+        best = min(best, time.process_time() - t0)
         frames = src.counters["frames_ok"]
     return frames / best if best > 0 else float("inf"), frames
 
 
 def run(args: argparse.Namespace) -> int:
     streams = _streams(args.frames, seed=1)
-    print(f"parser throughput, one core, {args.chunk}-byte reads, best of {args.repeat} "
+    print(f"parser throughput (CPU time, one core), {args.chunk}-byte reads, best of {args.repeat} "
           f"(goal: >= {GOAL:g}x the device's maximum output rate)")  # fmt: skip
     head = f"{'parser':<20} {'stream':<8} {'frames':>7} {'frames/s':>11} {'device max/s':>12} {'ratio':>8}  goal"
     print(head)
@@ -169,6 +170,6 @@ def run(args: argparse.Namespace) -> int:
             print(f"{name:<20} {label:<8} {frames:>7} {fps:>11,.0f} {max_rate:>12,.0f} {ratio:>7.0f}x  {verdict}")
     print("all parsers meet the goal" if ok_all else "some parsers miss the goal")
     with contextlib.suppress(OSError):
-        print(f"(load average during the run: {os.getloadavg()[0]:.2f} on {os.cpu_count()} cores; "
-              "figures scale down with load)")
+        print(f"(load average during the run: {os.getloadavg()[0]:.2f} on {os.cpu_count()} cores; CPU-time "
+              "figures still drop somewhat on a loaded machine: shared caches, frequency)")
     return 0
