@@ -5,6 +5,7 @@ from __future__ import annotations
 import dataclasses
 import functools
 import math
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -22,7 +23,8 @@ from sitl.bench_accuracy import (
     run_filter,
     variant_config,
 )
-from sitl.scenario import Outage, Segment, load_scenario
+from sitl.cli import main
+from sitl.scenario import SCENARIO_DIR, Outage, Segment, load_scenario
 from sitl.sim import SimFlight, simulate
 
 
@@ -135,3 +137,27 @@ class TestTable:
         lines = acceptance(agg, {"s": [(60.0, 75.0)]})
         assert lines == ["- s: default RMS 1.00 m (free DR 3.00, hold 20.00, benchmark 4.50): <= 1/2 free DR: yes, "
                          "<= 1/10 hold: yes, beats benchmark: yes"]
+
+
+class TestCommand:
+    @pytest.mark.slow
+    def test_bench_prints_the_table_and_writes_figures(
+        self, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+    ) -> None:
+        """`sitl bench accuracy` on a short scenario prints Table I, the outage errors and the acceptance lines."""
+        # GIVEN a 25 s hover with a 5 s outage (a scenario file outside sitl/scenarios)
+        text = (SCENARIO_DIR / "hover-jam15.toml").read_text(encoding="utf-8")
+        text = text.replace("duration_s = 105.0", "duration_s = 25.0").replace("start_s = 60.0", "start_s = 15.0")
+        text = text.replace("duration_s = 15.0", "duration_s = 5.0")
+        path = tmp_path / "short.toml"
+        path.write_text(text, encoding="utf-8")
+        # WHEN the benchmark and the default filter run on one seed
+        rc = main(["bench", "accuracy", "--scenarios", str(path), "--seeds", "1", "--variants", "default",
+                   "--out", str(tmp_path / "figs")])
+        # THEN the Markdown table, the references and a Fig. 11 PNG come out
+        out = capsys.readouterr().out
+        assert rc == 0
+        assert "| hover-jam15 |" in out and "| last-fix hold |" in out and "| free DR |" in out
+        assert "- hover-jam15: default RMS" in out
+        png = tmp_path / "figs" / "fig11-hover-jam15.png"
+        assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
