@@ -440,8 +440,8 @@ def spawn_service(port: int, record_dir: Path, extra: list[str] | None = None) -
     cmd += ["run", "--autopilot", f"udpin:127.0.0.1:{port}", "--record-dir", str(record_dir), *(extra or [])]
     env = dict(os.environ)
     env.setdefault("COMPANION_LOG_FORMAT", "json")
-    log = (record_dir / "service.log").open("wb")
-    return subprocess.Popen(cmd, stdout=log, stderr=subprocess.STDOUT, env=env)
+    with (record_dir / "service.log").open("wb") as log:  # the child keeps its own copy of the descriptor
+        return subprocess.Popen(cmd, stdout=log, stderr=subprocess.STDOUT, env=env)
 
 
 def stop_service(proc: subprocess.Popen[bytes], timeout_s: float = 5.0) -> int:
