@@ -37,8 +37,10 @@ from estimator.ukf import (
     FilterFault,
     SigmaPoints,
     UpdateResult,
+    cholesky_lower,
     predict_additive,
     predict_augmented,
+    solve_lower,
     update_additive,
     update_augmented,
 )
@@ -703,10 +705,11 @@ class NavFilter:
             s = slice(3 * i, 3 * i + 3)
             nu = res.innovation[s].copy()
             S = res.S[s, s].copy()
-            try:
-                nis = float(nu @ np.linalg.solve(S, nu))
-            except np.linalg.LinAlgError:
-                nis = math.inf
+            if len(sel) == 1:
+                nis = res.nis
+            else:  # the channel's own NIS from its block of S (a principal block of a PD S is PD)
+                w = solve_lower(cholesky_lower(S, "channel nis"), nu)
+                nis = float(w @ w)
             out[ch] = (nu, S, nis)
         return out
 

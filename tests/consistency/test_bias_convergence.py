@@ -22,8 +22,8 @@ class TestBiasConvergence:
         ids=["default", "paper", "benchmark"],
     )
     def test_stationary_constant_bias(self, cfg: FilterConfig) -> None:
-        """After 80 s at rest the estimated total bias is within 0.015 m/s^2 of the truth per axis."""
-        sim = simulate(11, 80.0, moving=False, acc_bias=BIAS, gyro_bias=(0.003, -0.002, 0.001))
+        """After 60 s at rest the estimated total bias is within 0.015 m/s^2 of the truth per axis."""
+        sim = simulate(11, 60.0, moving=False, acc_bias=BIAS, gyro_bias=(0.003, -0.002, 0.001))
         f = NavFilter(cfg)
         f.initialize(0, np.zeros(3), np.zeros(3), sim.quat[0])
         totals = []

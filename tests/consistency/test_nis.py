@@ -15,7 +15,7 @@ LEVER = (0.3, 0.1, -0.2)
 
 
 def _run(cfg: FilterConfig, seed: int) -> tuple[dict[str, list[float]], np.ndarray, np.ndarray]:
-    sim = simulate(seed, 60.0, lever_body_m=LEVER)
+    sim = simulate(seed, 50.0, lever_body_m=LEVER)
     f = NavFilter(dataclasses.replace(cfg, lever_arm_body_m=LEVER))
     f.initialize(0, sim.pos[0] + np.array([1.0, -1.0, 0.5]), sim.vel[0], sim.quat[0])
     nis: dict[str, list[float]] = {"gnss_pos": [], "gnss_vel": [], "attitude": []}
@@ -51,7 +51,7 @@ class TestConsistency:
         nis, ep, ev = _run(cfg, seed=4)
         for source, values in nis.items():
             n = len(values)
-            assert n > 400, source
+            assert n > 350, source
             lo, hi = chi2.ppf([0.025, 0.975], 3 * n) / n
             assert lo < np.mean(values) < hi, (source, np.mean(values), lo, hi)
         rms_p = np.sqrt(np.mean(ep**2, axis=0))

@@ -20,6 +20,7 @@ def _run(gnss: bool, seed: int) -> tuple[float, list[float], NavFilter]:
     gyro = 0.02 * rng.standard_normal((STEPS, 3)) + np.array([0.0, 0.0, 0.01])
     imu = [ImuSample((k + 1) * 10_000, acc[k], gyro[k]) for k in range(STEPS)]
     level = np.array([1.0, 0.0, 0.0, 0.0])
+    gnss_noise = rng.standard_normal((STEPS // 10 + 1, 6))
     worst_norm = 0.0
     min_eig: list[float] = []
     for k in range(STEPS):
@@ -28,8 +29,9 @@ def _run(gnss: bool, seed: int) -> tuple[float, list[float], NavFilter]:
         worst_norm = max(worst_norm, abs(float(np.sqrt(q @ q)) - 1.0))
         t = imu[k].t_us
         if gnss and k % 10 == 9:
-            f.update_gnss(GnssFix(t, rng.standard_normal(3), 0.2 * rng.standard_normal(3)))
-        if k % 20 == 4:  # the AHRS keeps roll/pitch observable (yaw follows the integrated rate)
+            e = gnss_noise[k // 10]
+            f.update_gnss(GnssFix(t, e[:3], 0.2 * e[3:]))
+        if k % 100 == 4:  # a 1 Hz AHRS keeps the attitude bounded (yaw follows the integrated rate)
             q_true = np.array([np.cos(0.005 * t * 1e-6), 0.0, 0.0, np.sin(0.005 * t * 1e-6)])
             f.update_attitude(AttitudeSample(t, q_true if gnss else level))
         if k % 5000 == 4999:
@@ -44,7 +46,7 @@ class TestLongRun:
     """No FilterFault, exact symmetry, PD and unit quaternion over 10^5 IMU steps."""
 
     def test_with_gnss(self) -> None:
-        """With 10 Hz GNSS and 5 Hz attitude: P symmetric PD at every checkpoint, |q| = 1 within 1e-9."""
+        """With 10 Hz GNSS and 1 Hz attitude: P symmetric PD at every checkpoint, |q| = 1 within 1e-9."""
         worst, eig, f = _run(True, seed=5)
         assert worst < 1e-9
         assert min(eig) > 0.0
