@@ -17,6 +17,7 @@ from __future__ import annotations
 import asyncio
 import contextlib
 import os
+import socket
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -304,6 +305,12 @@ class Link:
             else:
                 tr, _ = await loop.create_datagram_endpoint(lambda: dp, remote_addr=(s.host, s.port))
             self._dgram = tr
+            raw = tr.get_extra_info("socket")
+            if raw is not None:
+                # a stall of the event loop must not overflow the kernel's datagram queue (the default
+                # 208 KiB holds only a few hundred small packets); the kernel caps this at rmem_max
+                with contextlib.suppress(OSError):
+                    raw.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 4 << 20)
             sock = tr.get_extra_info("sockname")
             self.local_port = int(sock[1]) if sock else None
 

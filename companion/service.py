@@ -187,6 +187,7 @@ class Core:
         # liveness (host time)
         self.seen_host_us: dict[str, int] = {}
         self._requested_host_us: dict[str, int] = {}
+        self._request_backoff_us: dict[str, int] = {}
         self._next_hb_us = 0
         self._next_diag_us = 0
         self._next_timesync_us = 0
@@ -300,7 +301,7 @@ class Core:
             else:
                 self._on_service_message(msg, host_us, link)
         except DecodeError as exc:
-            self.reject(str(exc).split(":")[0] + "_rejected", detail=str(exc))
+            self.reject(f"{kind}_rejected", detail=str(exc))
 
     def _on_heartbeat(self, msg: Any, host_us: int) -> None:
         if msg.autopilot == mav2.MAV_AUTOPILOT_INVALID or msg.type == mav2.MAV_TYPE_GCS:
@@ -671,6 +672,7 @@ class Core:
         self._ekf_pending = None
         self.seen_host_us.clear()
         self._requested_host_us.clear()
+        self._request_backoff_us.clear()
 
     # -------------------------------------------------------------------- health transitions
     def _transition(self, tr: Transition) -> None:
@@ -865,13 +867,15 @@ class Core:
         for name, family, rate in wanted:
             seen = max((self.seen_host_us.get(k, -(1 << 62)) for k in family), default=-(1 << 62))
             last_req = self._requested_host_us.get(name)
-            stale = host_us - seen > timeout_us
-            if not force and (not stale or (last_req is not None and host_us - last_req < timeout_us)):
-                continue
-            if force and not stale and last_req is not None:
-                continue
+            if host_us - seen <= timeout_us:
+                self._request_backoff_us.pop(name, None)  # flowing: the next silence is asked about promptly
+                if not (force and last_req is None):
+                    continue
+            elif last_req is not None and host_us - last_req < self._request_backoff_us.get(name, timeout_us):
+                continue  # silent, but asked recently: ask again with backoff (2x, up to 30 s)
             self._requested_host_us[name] = host_us
             if last_req is not None:
+                self._request_backoff_us[name] = min(2 * self._request_backoff_us.get(name, timeout_us), 30_000_000)
                 self.counters["stream_rerequest"] += 1
                 self.log.info("stream_request", message=name, rate_hz=rate)
             self.emit("autopilot", self.enc.set_message_interval(self.ap_sysid, self.ap_compid, MSG_ID[name], rate))
