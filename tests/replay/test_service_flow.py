@@ -19,7 +19,7 @@ from pymavlink.dialects.v20 import ardupilotmega as mav2
 
 from tests.replay.test_service_peer import SPEED, T0_US, Flight, NullLog, Peer, fly, open_peer, start_service, wait_port
 
-pytestmark = [pytest.mark.e2e]
+pytestmark = [pytest.mark.e2e, pytest.mark.slow]
 
 OUT_START_US = T0_US + 10_000_000
 OUT_END_US = T0_US + 20_000_000

@@ -14,7 +14,7 @@ from pymavlink.dialects.v20 import ardupilotmega as mav2
 from companion.config import SCHEMA
 from tests.replay.test_service_peer import SPEED, T0_US, Peer, fly, open_peer, start_service, wait_port
 
-pytestmark = [pytest.mark.e2e]
+pytestmark = [pytest.mark.e2e, pytest.mark.slow]
 
 N_PARAMS = sum(1 for k in SCHEMA if k.param)
 
