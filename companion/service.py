@@ -352,6 +352,9 @@ class Core:
     # -------------------------------------------------------------------- IMU
     def _on_mav_imu(self, msg: Any, host_us: int) -> None:
         kind = msg.get_type()
+        if kind in ("HIGHRES_IMU", "RAW_IMU") and int(getattr(msg, "id", 0)) != 0:
+            self.counters["imu_other_instance"] += 1  # IMU2/IMU3 of a multi-IMU autopilot: not ours
+            return
         if self.imu_kind is None or (
             self.cfg["inputs.imu_message"] == "auto" and IMU_TYPES.index(kind) < IMU_TYPES.index(self.imu_kind)
             and self.imu_count < 50
