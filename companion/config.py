@@ -370,6 +370,20 @@ def _cross_check(cfg: Config) -> None:
         )
     if not str(cfg["link.autopilot"]).strip():
         raise ConfigError("link.autopilot = '': expected a link URL")
+    from companion.links import LinkError, parse_url
+
+    for key in ("link.autopilot", "link.gcs"):
+        if cfg[key]:
+            try:
+                parse_url(cfg[key])
+            except LinkError as exc:
+                raise ConfigError(f"{key} = {cfg[key]!r}: {exc}") from None
+    for key, kinds in (("inputs.imu", ("mti",)), ("inputs.gps", ("novatel", "nmea"))):
+        v = str(cfg[key])
+        kind, sep, dev = v.partition(":")
+        if v != "mavlink" and (kind not in kinds or not sep or not dev):
+            forms = ", ".join(k + ":DEV[:BAUD]" for k in kinds)
+            raise ConfigError(f"{key} = {v!r}: expected mavlink or {forms}")
 
 
 def _toml_value(v: Value) -> str:

@@ -33,7 +33,6 @@ def run(args: argparse.Namespace) -> int:
     import asyncio
 
     from companion.config import ConfigError, build_config
-    from companion.links import LinkError, parse_url
     from companion.logs import setup_logging
 
     overrides: dict[str, object] = {
@@ -49,17 +48,6 @@ def run(args: argparse.Namespace) -> int:
         overrides["recorder.enabled"] = False
     try:
         cfg = build_config(args.config, overrides, args.set)
-        for key in ("link.autopilot", "link.gcs"):
-            if cfg[key]:
-                try:
-                    parse_url(cfg[key])
-                except LinkError as exc:
-                    raise ConfigError(f"{key} = {cfg[key]!r}: {exc}") from None
-        for key, kinds in (("inputs.imu", ("mti",)), ("inputs.gps", ("novatel", "nmea"))):
-            v = str(cfg[key])
-            if v != "mavlink" and v.partition(":")[0] not in kinds:
-                forms = ", ".join(k + ":DEV[:BAUD]" for k in kinds)
-                raise ConfigError(f"{key} = {v!r}: expected mavlink or {forms}")
     except ConfigError as exc:
         print(f"companion run: config error: {exc}", file=sys.stderr)
         return 2

@@ -70,6 +70,8 @@ class TestValidation:
             ("[frames]\nconvention = \"enu\"\n", ["frames.convention", "'enu'", "'ardupilot'"]),
             ("[ekf_source]\noutage_set = 1\n", ["ekf_source.outage_set", "normal_set"]),
             ("[outage\n", ["invalid TOML"]),
+            ("[link]\nautopilot = \"udpin:127.0.0.1\"\n", ["link.autopilot", "ADDR:PORT"]),
+            ("[inputs]\ngps = \"ublox:/dev/ttyS0\"\n", ["inputs.gps", "nmea:DEV"]),
         ],
     )
     def test_errors_name_key_value_expectation(self, tmp_path: Path, text: str, needles: list[str]) -> None:
