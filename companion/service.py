@@ -257,6 +257,15 @@ class Core:
     def health(self) -> Health:
         return self.detector.state
 
+    @property
+    def mav_state(self) -> int:
+        """HEARTBEAT system_status: ACTIVE while estimates flow, STANDBY before, CRITICAL if the IMU stopped."""
+        if self.filter is not None and self.filter.initialized and self.imu_alive:
+            return int(mav2.MAV_STATE_ACTIVE)
+        if self.imu_count > 0 and not self.imu_alive:
+            return int(mav2.MAV_STATE_CRITICAL)
+        return int(mav2.MAV_STATE_STANDBY)
+
     # ==================================================================== inputs
     def on_message(self, msg: Any, host_us: int, link: str = "autopilot") -> None:
         """One parsed message from a link (the autopilot's, or the GCS's for what is addressed to us)."""
@@ -814,7 +823,7 @@ class Core:
         self.host_us = max(self.host_us, host_us)
         if host_us >= self._next_hb_us and self.ap_sysid is not None:
             self._next_hb_us = host_us + int(1e6 / float(self.cfg["mavlink.heartbeat_hz"]))
-            self.emit("all", self.enc.heartbeat())
+            self.emit("all", self.enc.heartbeat(self.mav_state))
         if self.imu_alive and self.last_imu_host_us is not None and (
             host_us - self.last_imu_host_us > int(self.cfg["inputs.imu_timeout_s"] * 1e6)
         ):

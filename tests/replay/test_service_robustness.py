@@ -70,6 +70,8 @@ class TestImuStop:
         assert len([w for w in walls if w > t_on]) > 50
         texts = " | ".join(peer.texts())
         assert "IMU stream stopped" in texts and "IMU stream back" in texts
+        states = [m.system_status for m in peer.of_type("HEARTBEAT")]
+        assert mav2.MAV_STATE_CRITICAL in states and states[-1] == mav2.MAV_STATE_ACTIVE
         assert code == 0
 
 
