@@ -539,6 +539,8 @@ class Core:
         return dataclasses.replace(fix, pos_ned_m=pos, vel_ned_mps=vel)
 
     def _gate_outcome(self, reports: list[FusionReport]) -> tuple[bool, str]:
+        if all(r.dim == 0 for r in reports):  # nothing was compared (stale, absent): no evidence either way
+            return False, "no innovation (" + ", ".join(sorted({r.reason for r in reports})) + ")"
         ok = True
         worst = ""
         for r in reports:
