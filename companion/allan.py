@@ -167,7 +167,8 @@ def overlapping_adev(
             np.multiply(theta[k0 + mm : k1 + mm], -2.0, out=b)  # Lau et al. eq. (6): a_{k+2m} - 2 a_{k+m} + a_k
             b += theta[k0 + 2 * mm : k1 + 2 * mm]
             b += theta[k0:k1]
-            total += float(np.dot(b, b))
+            np.multiply(b, b, out=b)
+            total += float(b.sum())  # not np.dot: a BLAS call per chunk stalls when the cores are shared
         avar[i] = total / (2.0 * count * mm * mm)  # / (2 tau^2 (N - 2m)) with theta in samples
     return AllanCurve(rate_hz=float(rate_hz), n_samples=n, m=ms, tau_s=ms / float(rate_hz), adev=np.sqrt(avar))
 
