@@ -229,20 +229,32 @@ def plot(res: Sensitivity, path: str, sigma_att: FloatArray, sigma_acc: FloatArr
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
+    # one row per position channel, one column per input: Fig. 3 (a) is an acceleration column, (b) an
+    # attitude column; the strongest input of each kind is framed
     n_show = min(len(res.X), 3000)
-    fig, axes = plt.subplots(2, 3, figsize=(13, 7.5))
+    fig, axes = plt.subplots(3, 6, figsize=(19, 9), sharey="row")
     for o, name in enumerate(OUTPUTS):
-        acc_i = 3 + int(np.nanargmax(np.abs(np.nan_to_num(res.corr[o, 3:]))))
-        att_i = int(np.nanargmax(np.abs(np.nan_to_num(res.corr[o, :3]))))
-        for row, i, unit, scale in ((0, acc_i, "m/s^2", 1.0), (1, att_i, "deg", math.degrees(1.0))):
-            ax = axes[row, o]
-            ax.plot(res.X[:n_show, i] * scale, res.Y[:n_show, o], ".", ms=1.5, alpha=0.5)
-            ax.set_xlabel(f"{INPUTS[i]} error ({unit})")
-            ax.set_ylabel(f"{name} position error (m)")
-            ax.set_title(f"({'ab'[row]}) r = {res.corr[o, i]:.2f}, S = {res.first_order[o, i]:.2f}", fontsize=9)
+        strongest = {
+            3 + int(np.argmax(np.abs(np.nan_to_num(res.corr[o, 3:])))),
+            int(np.argmax(np.abs(np.nan_to_num(res.corr[o, :3])))),
+        }
+        for i, input_name in enumerate(INPUTS):
+            ax = axes[o, i]
+            unit, scale = ("deg", math.degrees(1.0)) if i < 3 else ("m/s^2", 1.0)
+            ax.plot(res.X[:n_show, i] * scale, res.Y[:n_show, o], ".", ms=1.2, alpha=0.5,
+                    color="tab:blue" if i >= 3 else "tab:red")  # fmt: skip
+            ax.set_title(f"r = {res.corr[o, i]:.2f}, S = {res.first_order[o, i]:.2f}", fontsize=8)
             ax.grid(True, alpha=0.3)
+            if o == 2:
+                ax.set_xlabel(f"{input_name} error ({unit})", fontsize=8)
+            if i == 0:
+                ax.set_ylabel(f"{name} position error (m)", fontsize=8)
+            if i in strongest:
+                for spine in ax.spines.values():
+                    spine.set_linewidth(2.0)
     fig.suptitle(
-        f"Lau et al. Fig. 3: position error after T = {duration_s:g} s vs (a) acceleration and (b) attitude error; "
+        f"Lau et al. Fig. 3: position error after T = {duration_s:g} s against each attitude (red) and acceleration "
+        "(blue) error; "
         f"sigma_att = {np.degrees(sigma_att).round(2).tolist()} deg, sigma_acc = {sigma_acc.tolist()} m/s^2",
         fontsize=9,
     )
