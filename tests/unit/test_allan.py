@@ -230,3 +230,20 @@ class TestStaticCheck:
             acc + rng.normal(0, 1.0, (1000, 3)), gyro + np.sin(np.arange(1000) / 50)[:, None]
         )
         assert len(moving) == 2 and "gyro" in moving[0]
+
+
+class TestEntryPoints:
+    """The registered console commands reach these modules."""
+
+    def test_companion_allan_and_bench(self, tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+        """`companion allan ... --json` and `sitl bench allan --sizes 2e4` run through the CLI registries."""
+        from companion.cli import main as companion_main
+        from sitl.cli import main as sitl_main
+
+        path = _static_csv(tmp_path, seconds=60.0)
+        assert companion_main(["allan", str(path), "--json", "--channels", "acc"]) == 0
+        assert set(json.loads(capsys.readouterr().out)["channels"]) == {"acc_x", "acc_y", "acc_z"}
+        assert sitl_main(["bench", "allan", "--sizes", "2e4", "--repeat", "1"]) == 0
+        out = capsys.readouterr().out
+        row = next(line for line in out.splitlines() if line.strip().startswith("20000"))
+        assert float(row.split()[-1]) < 1e-9  # max relative difference against allantools
