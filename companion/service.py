@@ -41,6 +41,7 @@ from __future__ import annotations
 
 import asyncio
 import dataclasses
+import gc
 import math
 import signal
 import time
@@ -1012,6 +1013,8 @@ class Service:
             p.robust_parsing = True
             self._parsers[name] = p
         self.sources: list[Any] = []
+        self._rx_host_us = 0
+        self.latency_us: deque[int] = deque(maxlen=100_000)
         self.rx_messages = 0
         self.parse_errors = 0
 
@@ -1063,6 +1066,9 @@ class Service:
 
     def _emit(self, dest: str, msg: Any) -> None:
         buf = self.core.enc.pack(msg)
+        if self._rx_host_us and msg.get_msgId() == mav2.MAVLINK_MSG_ID_VISION_POSITION_ESTIMATE:
+            # input-to-output latency inside the process: from the datagram's arrival to this send
+            self.latency_us.append(time.monotonic_ns() // 1000 - self._rx_host_us)
         if self.recorder is not None:
             self.recorder.write(buf)
         if dest == "all":
@@ -1079,6 +1085,7 @@ class Service:
         while True:
             batch = await self.queue.get_batch()
             for name, m, host_us in batch:
+                self._rx_host_us = host_us
                 try:
                     core.on_message(m, host_us, name)
                 except Exception as exc:
@@ -1131,6 +1138,10 @@ class Service:
         """Run until SIGINT/SIGTERM or :meth:`stop`; returns the exit code (0)."""
         loop = asyncio.get_running_loop()
         self._open_sources()
+        # everything allocated so far lives as long as the process: keep it out of the collector's
+        # full passes, which otherwise stall the estimation path for milliseconds
+        gc.collect()
+        gc.freeze()
         installed = []
         for sig in (signal.SIGINT, signal.SIGTERM):
             try:
@@ -1161,8 +1172,12 @@ class Service:
                 self.notifier.stopping()
             if self.recorder is not None:
                 self.recorder.close()
+            lat = sorted(self.latency_us)
+            pct = {} if not lat else {"latency_p50_us": lat[len(lat) // 2],
+                                      "latency_p99_us": lat[min(len(lat) - 1, int(0.99 * len(lat)))],
+                                      "latency_max_us": lat[-1]}
             self.log.info("service_stop", estimates=self.core.estimates_sent, rx_messages=self.rx_messages,
-                          dropped=self.queue.dropped, **dict(self.core.counters))
+                          dropped=self.queue.dropped, **pct, **dict(self.core.counters))
         return 0
 
     def stop(self) -> None:

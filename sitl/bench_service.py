@@ -193,7 +193,9 @@ def _service_stop_counters(log_path: Path) -> dict[str, float]:
         except ValueError:
             continue
         if rec.get("event") == "service_stop":
-            found = {"queue_dropped": float(rec.get("dropped", 0)), "imu_gap": float(rec.get("imu_gap", 0))}
+            found = {"queue_dropped": float(rec.get("dropped", 0)), "imu_gap": float(rec.get("imu_gap", 0)),
+                     "in_p50_ms": float(rec.get("latency_p50_us", math.nan)) / 1e3,
+                     "in_p99_ms": float(rec.get("latency_p99_us", math.nan)) / 1e3}
     return found
 
 
@@ -255,13 +257,17 @@ def run(args: argparse.Namespace) -> int:
     tmp = Path(tempfile.mkdtemp(prefix="bench-service-"))
     box: list[int] = []
     print("sitl bench service: the real `companion run` process over loopback UDP")
-    print(f"{'input':>10} {'p50 ms':>8} {'p99 ms':>8} {'max ms':>8} {'CPU %':>7} {'estimates':>10}")
+    print("latency: IMU message sent -> VISION_POSITION_ESTIMATE received (loopback, both processes), and")
+    print("inside the service (datagram arrival -> estimate sent, from its own service_stop figures)")
+    print(f"{'input':>10} {'p50 ms':>8} {'p99 ms':>8} {'max ms':>8} {'CPU %':>7} {'estimates':>10} "
+          f"{'in-svc p50':>11} {'in-svc p99':>11}")
     for rate in (100.0, 400.0):
         sets = [f"inputs.imu_rate_hz={rate:g}"]
         r = asyncio.run(_run(rate, secs, 1.0, sets, box, tmp))
         cpu = f"{r['cpu_pct']:7.1f}" if "cpu_pct" in r else "      -"
         print(f"{rate:>7.0f} Hz {r.get('p50_ms', math.nan):8.3f} {r.get('p99_ms', math.nan):8.3f} "
-              f"{r.get('max_ms', math.nan):8.2f} {cpu} {int(r['estimates']):>10}")
+              f"{r.get('max_ms', math.nan):8.2f} {cpu} {int(r['estimates']):>10} "
+              f"{r.get('in_p50_ms', math.nan):11.3f} {r.get('in_p99_ms', math.nan):11.3f}")
     p50e, p99e = asyncio.run(_echo_baseline(min(secs, 5.0), 100.0))
     print(f"{'UDP echo':>10} {p50e:8.3f} {p99e:8.3f}   (a trivial echo process: this machine's own noise)")
     print(f"load average: {os.getloadavg()[0]:.2f} on {os.cpu_count()} cores")
