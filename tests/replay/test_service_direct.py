@@ -3,10 +3,12 @@
 from __future__ import annotations
 
 import asyncio
+import itertools
 import math
 import os
 import time
 from functools import reduce
+from typing import Any
 
 import numpy as np
 import pytest
@@ -95,3 +97,50 @@ class TestDirectGnss:
         assert max(err) < 1.0, err
         assert counters.get("handler_error", 0) == 0
         assert vpe[0].usec > T0_US
+
+
+class TestDirectImu:
+    """An Xsens MTi on a pty (`--imu mti:PTY`) with GPS from the autopilot: IMU and AHRS mapped to its time."""
+
+    def test_mti_imu_with_mavlink_gps(self) -> None:
+        """Estimates are made on the MTi's samples, stamped on the autopilot clock, and follow the trajectory."""
+        from estimator.types import AttitudeSample, ImuSample
+        from sitl.emulators.mti import MtiEmulator
+
+        fl = Flight()
+        imu = [ImuSample(k * 10_000, np.array([0.0, 0.0, -9.80665]), np.zeros(3)) for k in range(800)]
+        ahrs = [AttitudeSample(k * 40_000, fl.q()) for k in range(200)]
+        emu = MtiEmulator(imu, ahrs)
+
+        async def main() -> tuple[Peer, list[tuple[int, int]], dict[str, int]]:
+            svc, _log = await start_service([f"inputs.imu=mti:{emu.path}:115200"])
+            task = asyncio.create_task(svc.run())
+            port = await wait_port(svc)
+            peer = await open_peer(port, Peer(flight=fl))
+            peer.imu_off = True  # the autopilot's IMU is not used: the MTi is
+            skew: list[tuple[int, int]] = []
+
+            def on_rx(m: Any) -> None:
+                if m.get_type() == "VISION_POSITION_ESTIMATE":
+                    skew.append((m.usec, peer.now_us))
+
+            peer.on_rx = on_rx
+            emu.start()
+            await fly(peer, 5.0, speed=1.0)
+            svc.stop()
+            assert await asyncio.wait_for(task, 3.0) == 0
+            peer.close()
+            return peer, skew, dict(svc.core.counters)
+
+        try:
+            peer, skew, counters = asyncio.run(main())
+        finally:
+            emu.close()
+        vpe = peer.of_type("VISION_POSITION_ESTIMATE")
+        assert len(vpe) > 50, counters
+        assert all(b.usec > a.usec for a, b in itertools.pairwise(vpe))
+        assert max(abs(u - now) for u, now in skew) < 200_000  # on the autopilot's clock, not the host's
+        last = vpe[-10:]
+        err = [math.hypot(m.x - fl.pos(m.usec)[0], m.y - fl.pos(m.usec)[1]) for m in last]
+        assert max(err) < 1.5, err
+        assert counters.get("handler_error", 0) == 0
