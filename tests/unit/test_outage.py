@@ -23,10 +23,15 @@ def fix(t_us: int, **kw: object) -> GnssFix:
     return GnssFix(**base)  # type: ignore[arg-type]
 
 
+def state(d: OutageDetector) -> Health:
+    """The current state (read through a call so the type checker does not narrow it across calls)."""
+    return d.state
+
+
 def normal() -> OutageDetector:
     d = OutageDetector(CFG)
     d.on_fix(fix(0))
-    assert d.state is Health.NORMAL
+    assert state(d) is Health.NORMAL
     return d
 
 
@@ -39,13 +44,13 @@ class TestStart:
         for k in range(50):
             d.on_fix(fix(k * 200_000, fix_type=FixType.NO_GPS))
             assert not d.on_time(k * 200_000 + 100_000)
-        assert d.state is Health.WAITING and d.history == []
+        assert state(d) is Health.WAITING and d.history == []
 
     def test_first_good_fix(self) -> None:
         """The first good fix moves to NORMAL and is fused."""
         d = OutageDetector(CFG)
         dec = d.on_fix(fix(5 * S))
-        assert d.state is Health.NORMAL and dec.fuse
+        assert state(d) is Health.NORMAL and dec.fuse
         assert dec.transitions[0].reason == "first good fix"
 
 
@@ -69,7 +74,7 @@ class TestEntry:
         """A fix failing one quality check puts a NORMAL detector in OUTAGE and is not fused."""
         d = normal()
         dec = d.on_fix(fix(S, **kw))
-        assert d.state is Health.OUTAGE and not dec.fuse
+        assert state(d) is Health.OUTAGE and not dec.fuse
         assert needle in dec.transitions[0].reason
 
     def test_unknown_figures_are_not_failures(self) -> None:
@@ -83,14 +88,14 @@ class TestEntry:
         assert is_zero_fix(0.0, 0.0, 0.0) and not is_zero_fix(47.0, 8.0, 400.0)
         d = normal()
         d.on_fix(fix(S), failures=["fix of zeros"])
-        assert d.state is Health.OUTAGE and d.history[-1].reason == "fix of zeros"
+        assert state(d) is Health.OUTAGE and d.history[-1].reason == "fix of zeros"
 
     def test_timeout_on_sensor_time(self) -> None:
         """No new fix for longer than gps_timeout_s of sensor time (IMU clock) is an outage."""
         d = normal()
         assert d.on_time(900_000) == []
         tr = d.on_time(1_100_000)
-        assert d.state is Health.OUTAGE and "no GPS fix for 1.1 s" in tr[0].reason
+        assert state(d) is Health.OUTAGE and "no GPS fix for 1.1 s" in tr[0].reason
 
     def test_repeated_gate_failures(self) -> None:
         """gate_failures consecutive gate failures are an outage; fewer, or interrupted, are not."""
@@ -103,10 +108,10 @@ class TestEntry:
         for k in (4, 5):
             d.on_fix(fix(k * 200_000))
             d.gate_result(k * 200_000, False)
-        assert d.state is Health.NORMAL
+        assert state(d) is Health.NORMAL
         d.on_fix(fix(1_200_000))
         dec = d.gate_result(1_200_000, False, "gnss_pos NIS 99.0 > 16.3")
-        assert d.state is Health.OUTAGE
+        assert state(d) is Health.OUTAGE
         assert "3 consecutive" in dec.transitions[0].reason and "NIS 99.0" in dec.transitions[0].reason
 
 
@@ -116,7 +121,7 @@ class TestRecovery:
     def _outage(self) -> OutageDetector:
         d = normal()
         d.on_fix(fix(S, fix_type=FixType.NO_FIX))
-        assert d.state is Health.OUTAGE
+        assert state(d) is Health.OUTAGE
         return d
 
     def test_hysteresis(self) -> None:
@@ -124,7 +129,7 @@ class TestRecovery:
         d = self._outage()
         t = 2 * S
         dec = d.on_fix(fix(t))
-        assert d.state is Health.RECOVERING and dec.fuse
+        assert state(d) is Health.RECOVERING and dec.fuse
         states = []
         for k in range(1, 40):
             tk = t + k * 200_000
@@ -139,7 +144,7 @@ class TestRecovery:
         d = self._outage()
         d.on_fix(fix(2 * S))
         d.on_fix(fix(2 * S + 200_000, hdop=9.0))
-        assert d.state is Health.OUTAGE
+        assert state(d) is Health.OUTAGE
 
     def test_jump_after_persistent_disagreement(self) -> None:
         """Good fixes failing the gate for jump_after_s ask once for a jump, then must still prove themselves."""
@@ -153,12 +158,12 @@ class TestRecovery:
             if d.gate_result(tk, False).jump:
                 jumps.append(tk)
         assert jumps == [t + 4 * S]
-        assert d.state is Health.RECOVERING
+        assert state(d) is Health.RECOVERING
         for k in range(21, 40):
             tk = t + k * 200_000
             d.on_fix(fix(tk))
             d.gate_result(tk, True)
-        assert d.state is Health.NORMAL
+        assert state(d) is Health.NORMAL
 
     def test_every_transition_has_a_reason(self) -> None:
         """The history records old, new and a non-empty reason for every transition."""
@@ -172,4 +177,4 @@ class TestRecovery:
         """restart() forgets everything (autopilot reboot)."""
         d = self._outage()
         d.restart()
-        assert d.state is Health.WAITING and d.history == [] and d.last_fix_us is None
+        assert state(d) is Health.WAITING and d.history == [] and d.last_fix_us is None
