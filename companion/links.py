@@ -281,7 +281,7 @@ class Link:
             else:
                 self.connected = True
                 self.up.set()
-                self._log("info", "link_up", peer=str(self.spec))
+                self._log("info", "link_up", peer=str(self.spec), local_port=self.local_port)
                 try:
                     await closed
                 finally:

@@ -158,8 +158,7 @@ class OutageDetector:
                     d.jump = True
                     self._bad_gate_since_us = None
                     self._good_since_us = t_us
-                    self._note(t_us, "good fixes disagreed with the inertial solution for "
-                               f"{self.cfg.jump_after_s:g} s: position reset onto GNSS", d)
+                    self._note(t_us, f"GNSS disagreed for {self.cfg.jump_after_s:g} s: position reset to it", d)
         return d
 
     def on_time(self, t_us: int) -> list[Transition]:

@@ -517,7 +517,7 @@ class Core:
         for tr in d2.transitions:
             self._transition(tr)
         if d2.jump:
-            self._reset_filter(fix, "GNSS disagreed with the inertial solution")
+            self._reset_filter(fix, "jump to GNSS")
 
     def _fix_for_filter(self, fix: GnssFix, f: NavFilter) -> GnssFix:
         """Antenna -> IMU reference point (lever arm), velocity as configured (see module docstring)."""
@@ -592,7 +592,7 @@ class Core:
         self._use_origin(origin, "set")
         if self.ap_sysid is not None:
             self.emit("autopilot", self.enc.set_gps_global_origin(self.ap_sysid, origin, t_us))
-        self.text("notice", "Nav: no EKF origin from the autopilot, set it from the first fix")
+        self.text("notice", "Nav: no EKF origin, set it from the first fix")
 
     def _request_origin(self, host_us: int) -> None:
         if self.origin is not None or self.ap_sysid is None:
@@ -708,7 +708,7 @@ class Core:
         elif tr.new is Health.RECOVERING:
             if f is not None:
                 f.force_outage(False)  # fuse the returned GNSS through the gate (converge before switching)
-            self.text("notice", f"Nav: GNSS back, checking it ({tr.reason})")
+            self.text("notice", f"Nav: GNSS back, checking ({tr.reason})")
         elif tr.new is Health.NORMAL:
             if f is not None:
                 f.force_outage(False)
@@ -1040,9 +1040,13 @@ class Service:
                 parser.buf_index = 0
                 parser.expected_length = mav2.HEADER_LEN_V1 + 2
             rec = self.recorder
+            enc = self.core.enc
             for m in msgs:
                 if m.get_type() == "BAD_DATA":
                     self.core.reject("bad_data", link=name)
+                    continue
+                if m.get_srcComponent() == enc.compid and m.get_srcSystem() == enc.sysid:
+                    self.core.counters["own_echo"] += 1  # a router looping our own traffic back
                     continue
                 self.rx_messages += 1
                 if rec is not None:
