@@ -48,7 +48,10 @@ def offline_config(overrides: dict[str, Any] | None = None) -> Config:
     return build_config(overrides=values)
 
 
-def run_offline(inp: ReplayInput, *, cfg: Config | None = None, log: Any = None) -> ReplayResult:
+def run_offline(inp: ReplayInput, *, cfg: Config | None = None, log: Any = None, faults: Any = None) -> ReplayResult:
+    """``faults``: a :class:`sitl.faults.FaultPlan` without link faults (those need the UDP link)."""
+    if faults and faults.needs_transport:
+        raise ValueError("link faults need the UDP link (run online)")
     cfg = cfg or offline_config()
     to_service, to_autopilot = _Pipe(), _Pipe()
     proto = ScriptedAutopilot(inp)
@@ -77,7 +80,7 @@ def run_offline(inp: ReplayInput, *, cfg: Config | None = None, log: Any = None)
         return clock_us[0] / 1e6
 
     proto.clock = clock_s  # receive stamps on the virtual clock, so latency and gaps are in sensor time
-    player = Player(proto)
+    player = Player(proto, faults)
     player.handshake()
     deliver()
     next_tick = player.t_start
@@ -93,4 +96,4 @@ def run_offline(inp: ReplayInput, *, cfg: Config | None = None, log: Any = None)
             deliver()
     core.tick(clock_us[0] + TICK_US)
     deliver()
-    return finish(proto, player, mode="offline")
+    return finish(proto, player, faults, mode="offline")

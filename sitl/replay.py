@@ -15,6 +15,7 @@ from __future__ import annotations
 import argparse
 import asyncio
 import contextlib
+import dataclasses
 import math
 import os
 import signal
@@ -135,6 +136,7 @@ class ScriptedAutopilot(asyncio.DatagramProtocol):
         self.bad_rx = 0
         self.on_rx = on_rx
         self.clock: Callable[[], float] = time.monotonic  # receive stamps (offline: the virtual clock)
+        self.rx_filter: Callable[[bytes], bool] | None = None  # sitl.faults: False drops the datagram (link lost)
 
     # -- sending --------------------------------------------------------------------------------
     def connection_made(self, transport: asyncio.BaseTransport) -> None:
@@ -157,6 +159,8 @@ class ScriptedAutopilot(asyncio.DatagramProtocol):
 
     # -- receiving ------------------------------------------------------------------------------
     def datagram_received(self, data: bytes, addr: tuple[str | Any, int]) -> None:
+        if self.rx_filter is not None and not self.rx_filter(data):
+            return
         wall = self.clock()
         self.raw_rx.append((wall, data))
         for m in self.rx_mav.parse_buffer(data) or []:
@@ -328,9 +332,11 @@ class Player:
     the same ``time_usec`` (as ArduPilot does), and sends GPS_GLOBAL_ORIGIN every 5 s once it has one.
     """
 
-    def __init__(self, proto: ScriptedAutopilot) -> None:
+    def __init__(self, proto: ScriptedAutopilot, faults: Any = None) -> None:
         self.proto = proto
         self.timeline = build_timeline(proto.inp, proto.mav)
+        if faults:  # sitl.faults.FaultPlan: IMU gaps, time jumps, reboots (play times unchanged)
+            self.timeline = faults.apply_timeline(self.timeline, proto.inp.span_us[0])
         self.i = 0
         self.t_start = self.timeline[0][0]
         self.sent_at: dict[int, float] = {}  # IMU t_us -> clock of the send (for latency)
@@ -378,9 +384,15 @@ class Player:
                 f"({(self.proto.now_us - self.t_start) / 1e6:.0f} s sensor time)")
 
 
-def finish(proto: ScriptedAutopilot, player: Player, **extra: Any) -> ReplayResult:
-    """Score what the service sent back."""
+def finish(proto: ScriptedAutopilot, player: Player, faults: Any = None, **extra: Any) -> ReplayResult:
+    """Score what the service sent back (with ``faults``: estimate times mapped back onto the flight's)."""
     est, texts = collect_estimates(proto.received)
+    if faults:
+        est.t_us = faults.restore_times(est.t_us)
+        est.vel_t_us = faults.restore_times(est.vel_t_us)
+        extra["faults"] = faults.describe()
+        if faults.transport is not None:
+            extra["link_faults"] = dataclasses.asdict(faults.transport.stats)
     lat = np.array([r - player.sent_at[t] for t, r in zip(est.t_us.tolist(), est.rx_wall_s.tolist(), strict=True)
                     if t in player.sent_at])
     sc = score(proto.inp, est, latencies_s=lat, statustext=texts)
@@ -401,11 +413,15 @@ async def run_online(
     tail_s: float = 1.0,
     live: LiveStatus | None = None,
     progress: bool = True,
+    faults: Any = None,
 ) -> ReplayResult:
+    """Play ``inp`` to a service at host:port; ``faults`` is a :class:`sitl.faults.FaultPlan` (or None)."""
     loop = asyncio.get_running_loop()
     proto = ScriptedAutopilot(inp, on_rx=live.on_rx if live else None)
     transport, _ = await loop.create_datagram_endpoint(lambda: proto, remote_addr=(host, port))
-    player = Player(proto)
+    if faults:
+        proto.transport = faults.wrap(transport, proto, speed=speed)
+    player = Player(proto, faults)
     try:
         # Heartbeats until the service answers (it learns our address from the first datagram).
         deadline = time.monotonic() + wait_service_s
@@ -428,10 +444,11 @@ async def run_online(
                 print(player.progress(), file=sys.stderr, flush=True)
         await asyncio.sleep(tail_s)
     finally:
+        proto.transport.close()
         transport.close()
     if live:
         live.done()
-    return finish(proto, player, speed=speed, mode="online")
+    return finish(proto, player, faults, speed=speed, mode="online")
 
 
 def spawn_service(port: int, record_dir: Path, extra: list[str] | None = None) -> subprocess.Popen[bytes]:
@@ -488,12 +505,22 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--no-plot", action="store_true", help="skip the figure")
     parser.add_argument("--live", action="store_true", help="show a live status line")
     parser.add_argument("--service-arg", action="append", default=[], help="extra argument for a spawned service")
+    parser.add_argument("--fault", action="append", default=[], metavar="NAME[:ARGS]",
+                        help="inject a fault on the autopilot's side (repeatable), e.g. loss:0.2:5, imugap:20:2, "
+                             "spoof:25:50, reboot:30, linkdown:20:3; see sitl/faults.py")
 
 
 def run(args: argparse.Namespace) -> int:
     try:
         outages = [parse_outage(o) for o in args.outage]
         inp = load_source(args.source, outages_s=outages, seed=args.seed, autopilot=args.autopilot)
+        from sitl.faults import FaultPlan
+
+        plan = FaultPlan.parse(getattr(args, "fault", []) or [], seed=args.seed)
+        if plan.needs_transport and args.offline:
+            raise ValueError("link faults (loss, dup, reorder, jitter, corrupt, linkdown) need the UDP link: "
+                             "drop --offline")
+        inp = plan.apply_input(inp)
     except (ValueError, FileNotFoundError) as exc:
         print(f"sitl replay: {exc}", file=sys.stderr)
         return 2
@@ -503,7 +530,7 @@ def run(args: argparse.Namespace) -> int:
     if args.offline:
         from sitl.offline import run_offline
 
-        res = run_offline(inp)
+        res = run_offline(inp, faults=plan)
         exit_code = 0
     else:
         live = LiveStatus(inp) if args.live else None
@@ -521,7 +548,7 @@ def run(args: argparse.Namespace) -> int:
             rec_dir.mkdir(parents=True, exist_ok=True)
             proc = spawn_service(port, rec_dir, args.service_arg)
         try:
-            res = asyncio.run(run_online(inp, host, port, speed=args.speed, live=live))
+            res = asyncio.run(run_online(inp, host, port, speed=args.speed, live=live, faults=plan))
         except TimeoutError as exc:
             print(f"sitl replay: {exc}", file=sys.stderr)
             if proc is not None:
