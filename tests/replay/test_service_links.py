@@ -162,13 +162,13 @@ class TestTransports:
         asyncio.run(main())
 
     def test_serial_pty(self) -> None:
-        """A serial DEVICE:BAUD link on a real pty: bytes both ways through the fd transport."""
+        """A serial DEVICE:BAUD link on a real pty: bytes both ways; when the device vanishes it retries."""
 
         async def main() -> None:
             master, slave = os.openpty()
             name = os.ttyname(slave)
             got, on_data = _collector()
-            link = Link(f"{name}:57600", on_data)
+            link = Link(f"{name}:57600", on_data, reconnect_min_s=0.05, reconnect_max_s=0.1)
             task = asyncio.create_task(link.run())
             await _until(lambda: link.connected)
             os.write(master, b"from-device")
@@ -181,11 +181,12 @@ class TestTransports:
                 if len(buf) >= 9:
                     break
             assert buf == b"to-device"
+            os.close(master)  # the device goes away (USB adapter pulled): reads fail, the link retries
+            os.close(slave)
+            await _until(lambda: not link.connected and link.errors >= 1)
             task.cancel()
             with contextlib.suppress(asyncio.CancelledError):
                 await task
-            os.close(master)
-            os.close(slave)
 
         asyncio.run(main())
 
