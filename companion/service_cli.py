@@ -53,6 +53,9 @@ def run(args: argparse.Namespace) -> int:
         return 2
 
     log = setup_logging(cfg["log.level"], cfg["log.format"])
+    limited = limit_blas_threads()
+    if limited:
+        log.debug("blas_threads", libraries=limited)
 
     from companion.notify import Notifier
     from companion.recorder import Recorder
@@ -82,3 +85,34 @@ def run(args: argparse.Namespace) -> int:
         return 2
     finally:
         notifier.close()
+
+
+def limit_blas_threads() -> list[str]:
+    """One BLAS thread: the filter's 19x19 algebra is far too small to gain from threads, and OpenBLAS's
+    spinning worker threads cost CPU and latency (measured: 9 -> 7 % of a core at 100 Hz, in-process p99
+    1.1 -> 0.8 ms). numpy is already loaded by the command registry, so the environment variable is too
+    late; call the bundled OpenBLAS libraries' own setters (numpy's and scipy's). Best effort."""
+    import ctypes
+    import glob
+    import importlib.util
+
+    os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
+    done: list[str] = []
+    for pkg in ("numpy", "scipy"):
+        spec = importlib.util.find_spec(pkg)
+        if spec is None or not spec.submodule_search_locations:
+            continue
+        base = os.path.dirname(next(iter(spec.submodule_search_locations)))
+        for path in glob.glob(os.path.join(base, f"{pkg}.libs", "*openblas*.so*")):
+            try:
+                lib = ctypes.CDLL(path)
+            except OSError:
+                continue
+            for name in ("scipy_openblas_set_num_threads64_", "scipy_openblas_set_num_threads",
+                         "openblas_set_num_threads64_", "openblas_set_num_threads"):
+                fn = getattr(lib, name, None)
+                if fn is not None:
+                    fn(1)
+                    done.append(os.path.basename(path))
+                    break
+    return done
