@@ -194,6 +194,7 @@ class NavFilter:
         self._gyro_raw = np.zeros(3)
         self._Q_base = np.zeros((n, n))
         self._Q_base_att = np.zeros((n, n))
+        self._zeros_nn = np.zeros((n, n))
         self._q_att = 0.0
         self._jit_minus_att = 0.0
         self._Qn = np.zeros((M.N_NOISE, M.N_NOISE))
@@ -467,18 +468,22 @@ class NavFilter:
         try:
             if cfg.augmented:
 
-                nidx = self._noise_idx
+                nidx, full = self._noise_idx, len(self._noise_idx) == M.N_NOISE
 
                 def fa(X: FloatArray, Wa: FloatArray) -> FloatArray:
-                    W = np.zeros((X.shape[0], M.N_NOISE))
-                    W[:, nidx] = Wa
+                    if full:
+                        W = Wa
+                    else:
+                        W = np.zeros((X.shape[0], M.N_NOISE))
+                        W[:, nidx] = Wa
                     return M.propagate(
                         X, acc, gyro, dt, grav, awnb=awnb, accel_scale=scale,
                         rate_corr_body_radps=rate_corr, acc_corr_ned_mps2=acc_corr, W=W,
                     )
 
-                jit = np.zeros((M.N_STATE, M.N_STATE))
-                jit[M.QUAT, M.QUAT] = self._quat_q(x[M.QUAT], 0.0)
+                q = x[M.QUAT]
+                jit = self._zeros_nn.copy()  # the norm-direction jitter only (the noise is in the points)
+                jit[M.QUAT, M.QUAT] = (cfg.quat_jitter * q)[:, None] * q[None, :]
                 x_new, P_new = predict_augmented(x, P, fa, self._Qn, self._sp_aug_pred, M.state_mean, None, jit)
             else:
 
