@@ -28,6 +28,7 @@ class Recorder:
         self._serial = 0
         self.packets = 0
         self.bytes = 0
+        self.errors = 0
         self.files: list[Path] = []
         self._stamp = time.strftime("%Y%m%d-%H%M%S", time.gmtime())
         self._open()
@@ -52,25 +53,34 @@ class Recorder:
                     old.unlink(missing_ok=True)
 
     def write(self, packet: bytes, unix_us: int | None = None) -> None:
+        """Record one packet; a failing disk is counted (``errors``), never raised into the service."""
         if self._file is None:
             return
         t = time.time_ns() // 1000 if unix_us is None else unix_us
-        self._file.write(_HDR.pack(t))
-        self._file.write(packet)
-        n = _HDR.size + len(packet)
-        self._size += n
-        self.bytes += n
-        self.packets += 1
-        if self._size >= self.max_bytes:
-            self._file.close()
-            self._open()
+        try:
+            self._file.write(_HDR.pack(t) + packet)
+            n = _HDR.size + len(packet)
+            self._size += n
+            self.bytes += n
+            self.packets += 1
+            if self._size >= self.max_bytes:
+                self._file.close()
+                self._open()
+        except (OSError, ValueError):  # disk full, or the file could not be reopened at rotation
+            self.errors += 1
 
     def flush(self) -> None:
         if self._file is not None:
-            self._file.flush()
+            try:
+                self._file.flush()
+            except (OSError, ValueError):
+                self.errors += 1
 
     def close(self) -> None:
         if self._file is not None:
-            self._file.flush()
-            self._file.close()
+            try:
+                self._file.flush()
+                self._file.close()
+            except OSError:
+                self.errors += 1
             self._file = None
