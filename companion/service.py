@@ -158,6 +158,7 @@ class Core:
         self.imu_count = 0
         self.last_att: AttitudeSample | None = None
         self.last_gps_time: dict[int, int] = {}
+        self._last_gps_content: dict[int, tuple[int, ...]] = {}
         self.last_geodetic: GnssGeodetic | None = None
         self.first_good_geo: GnssGeodetic | None = None
         self.last_good_fix: GnssFix | None = None
@@ -464,14 +465,29 @@ class Core:
             return
         t_raw = int(msg.time_usec)
         last = self.last_gps_time.get(inst)
+        content = (int(msg.fix_type), int(msg.lat), int(msg.lon), int(msg.alt), int(msg.eph), int(msg.epv))
         if last is not None and t_raw <= last:
             if t_raw == last:
-                self.counters["gps_repeat"] += 1  # the autopilot repeats each fix at the stream rate
+                if content == self._last_gps_content.get(inst):
+                    self.counters["gps_repeat"] += 1  # the autopilot repeats each fix at the stream rate
+                    return
+                # same stamp, different content (a receiver dropping its fix without a new time): the
+                # quality change must reach the outage detector; it is not fused twice (same time)
+                self._last_gps_content[inst] = content
+                self.counters["gps_same_time_changed"] += 1
+                g = decode_gps(msg, self.unix.to_boot_us(t_raw) or t_raw)
+                if self.origin is not None:
+                    fix = fix_from_geodetic(self.origin, g, self.convention)  # type: ignore[arg-type]
+                    fails = quality_failures(fix, self.detector.cfg)
+                    if fails:
+                        for tr in self.detector.on_fix(fix, fails).transitions:
+                            self._transition(tr)
                 return
             if t_raw > last - 5_000_000:
                 self.reject("gps_time_backwards")
                 return
         self.last_gps_time[inst] = t_raw
+        self._last_gps_content[inst] = content
         t_us = self.unix.to_boot_us(t_raw)
         if t_us is None:
             self.reject("gps_unix_time_unmapped")

@@ -249,3 +249,21 @@ class TestSystemdWatchdog:
         assert waiting.count(b"WATCHDOG=1") >= 5
         assert running.count(b"WATCHDOG=1") >= 5
         assert any(m.startswith(b"STATUS=") for m in running)
+
+
+class TestGpsRepeats:
+    """Repeated fixes are de-duplicated on time_usec, but a changed repeat still reaches the detector."""
+
+    def test_same_time_lost_fix_is_an_outage(self) -> None:
+        """The last fix re-sent with the same time_usec but fix_type 1: outage at once, nothing fused."""
+        b = Bench()
+        b.run(3.0)
+        assert b.core.counters["gps_repeat"] > 5
+        last_t = b.core.last_gps_time[1]
+        m = b.peer.gps_msg(last_t)
+        m.fix_type = 1
+        b.peer.send(m)
+        b.deliver()
+        assert b.core.health.value == "outage"
+        assert b.core.counters["gps_same_time_changed"] == 1
+        assert any("NO_FIX" in t for t in b.peer.texts())
