@@ -236,12 +236,13 @@ class Core:
             self._gate_cache.clear()
         if path.startswith("filter.") or path == "outage.dop_threshold":
             new = filter_config_from(self.cfg, self.fcfg)
-            NavFilter._validate_config(new)
             self.fcfg = new
             if self.filter is not None:
-                # NavFilter reads its public ``config`` at each update (noise, R, eq. (25) threshold);
-                # the IMU noise tables follow at the next change of the IMU interval.
-                self.filter.config = dataclasses.replace(new, origin_lat_rad=self.filter.config.origin_lat_rad)
+                # assigning NavFilter.config validates it and keeps the state (noise tables rebuilt)
+                try:
+                    self.filter.config = dataclasses.replace(new, origin_lat_rad=self.filter.config.origin_lat_rad)
+                except ValueError as exc:
+                    self.log.error("filter_config_refused", key=path, error=str(exc))
         self.log.info("config_changed", key=path, value=self.cfg[path])
 
     def gate(self, dof: int) -> float:

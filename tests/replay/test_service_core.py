@@ -267,3 +267,22 @@ class TestGpsRepeats:
         assert b.core.health.value == "outage"
         assert b.core.counters["gps_same_time_changed"] == 1
         assert any("NO_FIX" in t for t in b.peer.texts())
+
+
+class TestLiveTuning:
+    """A PARAM_SET of a noise setting reaches the running filter without resetting it."""
+
+    def test_noise_param_live(self) -> None:
+        """NAV_ACC_NSE=0.05 from a GCS: the filter's acc_noise_density is 0.05, state kept, no reset."""
+        b = Bench()
+        b.run(3.0)
+        f = b.core.filter
+        assert f is not None
+        gcs = mav2.MAVLink(None, srcSystem=255, srcComponent=190)
+        rx = mav2.MAVLink(None)
+        msg = rx.parse_buffer(gcs.param_set_encode(1, 197, b"NAV_ACC_NSE", 0.05, 9).pack(gcs))[0]
+        b.core.on_message(msg, b.host_us, "gcs")
+        assert b.core.filter is f
+        assert f.config.acc_noise_density == pytest.approx(0.05)
+        b.run(1.0)
+        assert b.vpe()[-1].reset_counter == 0
