@@ -197,11 +197,11 @@ def evaluate(case: Case, res: Any, clean: Any) -> Outcome:
         inside = int(np.sum((tv >= a) & (tv < b)))
         if inside:
             problems.append(f"{inside} estimates stamped inside the IMU silence")
-    if case.stops:
-        for a, b in silent:
-            gap = np.diff(tv[(tv >= a - 1_000_000) & (tv < b + 1_000_000)]) / 1e6
-            if gap.size == 0 or gap.max() < 0.5 * (b - a) / 1e6:
-                problems.append("estimates did not stop across the IMU silence")
+    if case.stops:  # stopped: none inside (checked above); resumed: some after, within 3 s
+        for _a, b in silent:
+            later = tv[tv >= b]
+            if later.size == 0 or later[0] > b + 3_000_000:
+                problems.append("estimates did not resume within 3 s after the IMU silence")
     # honest: large steps carry a reset_counter change
     if tv.size > 1:
         step = np.hypot(np.diff(pv[:, 0]), np.diff(pv[:, 1]))
