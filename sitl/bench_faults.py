@@ -28,9 +28,13 @@ import tempfile
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
+
+if TYPE_CHECKING:
+    from sitl.replay import ReplayResult
+    from sitl.replay_source import ReplayInput
 
 # the fault starts at FAULT_S (s from the flight start); the flight lasts ~FLIGHT_S
 FAULT_S = 15.0
@@ -245,7 +249,7 @@ def evaluate(case: Case, res: Any, clean: Any) -> Outcome:
     return Outcome(case, not problems, observed, error, problems, h_rms, h_after, h_max)
 
 
-def fly(inp: Any, case: Case | None, *, offline: bool, speed: float, seed: int, work: Path) -> Any:
+def fly(inp: ReplayInput, case: Case | None, *, offline: bool, speed: float, seed: int, work: Path) -> ReplayResult:
     """One run of ``inp`` with the case's faults (None: clean), online through a spawned service or offline."""
     from sitl.faults import FaultPlan
     from sitl.offline import run_offline
