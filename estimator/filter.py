@@ -109,6 +109,11 @@ class FilterConfig:
     ukf_beta: float = 2.0
     ukf_kappa: float = 0.0
     max_dt_s: float = 0.5  # IMU gaps above this are not integrated (counted in imu_gaps)
+    # a shorter gap (> 2.5 nominal steps) is integrated with the sample after it (zero-order hold);
+    # optionally the unknown motion over the missing time adds covariance (|a| ~ gap_acc_sigma,
+    # |w| ~ gap_rate_sigma). Off by default: the service bridges/restarts over IMU gaps itself.
+    gap_acc_sigma_mps2: float = 0.0
+    gap_rate_sigma_radps: float = 0.0
 
     @classmethod
     def paper(cls) -> FilterConfig:
@@ -123,6 +128,8 @@ class FilterConfig:
             outage_fuse=True,
             latency_compensation=False,
             awnb_rw=0.0,
+            gap_acc_sigma_mps2=0.0,
+            gap_rate_sigma_radps=0.0,
         )
 
     @classmethod
@@ -139,6 +146,8 @@ class FilterConfig:
             latency_compensation=False,
             awnb_rw=0.0,
             init_awnb_sigma=1e-3,
+            gap_acc_sigma_mps2=0.0,
+            gap_rate_sigma_radps=0.0,
         )
 
     def replace(self, **changes: object) -> FilterConfig:
@@ -205,6 +214,8 @@ class NavFilter:
         self.rejected_gnss = 0
         self.rejected_attitude = 0
         self.imu_gaps = 0
+        self.imu_short_gaps = 0
+        self._dt_nominal = 0.0
         self.faults = 0
         self.imu_steps = 0
         self.last_rejection = ""
@@ -261,7 +272,8 @@ class NavFilter:
             v = getattr(cfg, name)
             if not (math.isfinite(v) and v > 0.0):
                 raise ValueError(f"FilterConfig.{name} must be finite and > 0, got {v!r}")
-        for name in ("acc_bias_rw", "awnb_rw", "gyro_bias_rw", "dop_hysteresis"):
+        for name in ("acc_bias_rw", "awnb_rw", "gyro_bias_rw", "dop_hysteresis", "gap_acc_sigma_mps2",
+                     "gap_rate_sigma_radps"):
             v = getattr(cfg, name)
             if not (math.isfinite(v) and v >= 0.0):
                 raise ValueError(f"FilterConfig.{name} must be finite and >= 0, got {v!r}")
@@ -307,6 +319,7 @@ class NavFilter:
             "rejected_gnss": self.rejected_gnss,
             "rejected_attitude": self.rejected_attitude,
             "imu_gaps": self.imu_gaps,
+            "imu_short_gaps": self.imu_short_gaps,
             "faults": self.faults,
             "reset_count": self.reset_count,
         }
@@ -497,10 +510,33 @@ class NavFilter:
         except FilterFault:
             self.faults += 1
             raise
+        nom = self._dt_nominal
+        if nom > 0.0 and dt > 2.5 * nom:
+            self.imu_short_gaps += 1
+            if cfg.gap_acc_sigma_mps2 > 0.0 or cfg.gap_rate_sigma_radps > 0.0:
+                P_new = P_new + self._gap_Q(x_new[M.QUAT], dt - nom)
+        elif nom == 0.0 or dt < 1.8 * nom:
+            self._dt_nominal = dt if nom == 0.0 else 0.95 * nom + 0.05 * dt
         self._x, self._P = x_new, P_new
         self._t_us = int(imu.t_us)
         self._gyro_raw = gyro
         self.imu_steps += 1
+
+    def _gap_Q(self, q: FloatArray, miss_s: float) -> FloatArray:
+        """Covariance of the unknown motion over ``miss_s`` of missing IMU data (not in the paper).
+
+        An unknown but steady acceleration of size gap_acc_sigma and rate of size gap_rate_sigma over the
+        gap: velocity sigma a*T, position sigma a*T^2/2 (fully correlated), attitude sigma w*T.
+        """
+        c = self.config
+        va, vr = c.gap_acc_sigma_mps2**2, c.gap_rate_sigma_radps**2
+        Q = np.zeros((M.N_STATE, M.N_STATE))
+        i3 = np.eye(3)
+        Q[M.POS, M.POS] = va * miss_s**4 / 4.0 * i3
+        Q[M.POS, M.VEL] = Q[M.VEL, M.POS] = va * miss_s**3 / 2.0 * i3
+        Q[M.VEL, M.VEL] = va * miss_s**2 * i3
+        Q[M.QUAT, M.QUAT] = 0.25 * vr * miss_s**2 * (np.eye(4) - np.outer(q, q))
+        return Q
 
     def _earth_terms(self, x: FloatArray) -> tuple[FloatArray, FloatArray]:
         """C^T (omega_ie + omega_en) in body (eq. (17)) and -(2 omega_ie + omega_en) × v (eq. (1)).

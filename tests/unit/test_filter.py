@@ -147,6 +147,24 @@ class TestImuRejection:
         assert (np.diag(f.P) >= np.diag(P0)).all() and f.P[3, 3] > P0[3, 3]
 
 
+class TestShortGap:
+    """A gap below max_dt_s is integrated, with covariance for the motion nobody measured."""
+
+    def test_short_gap_inflates_covariance(self) -> None:
+        """0.3 s without IMU at 100 Hz: with gap_acc_sigma 2 the velocity variance grows by (2 * 0.29 s)^2."""
+        grow = {}
+        on = FilterConfig().replace(gap_acc_sigma_mps2=2.0, gap_rate_sigma_radps=0.3)
+        for name, cfg in (("on", on), ("off", FilterConfig())):
+            f = _filter(cfg, steps=100)
+            p0 = f.P[3, 3]
+            f.predict(ImuSample(f.t_us + 300_000, ACC_REST, np.zeros(3)))
+            assert f.imu_short_gaps == 1 and f.imu_gaps == 0 and f.t_us == 1_300_000
+            grow[name] = f.P[3, 3] - p0
+            f.predict(ImuSample(f.t_us + 10_000, ACC_REST, np.zeros(3)))  # the nominal rate is kept
+            assert f.imu_short_gaps == 1
+        assert grow["on"] - grow["off"] == pytest.approx((2.0 * 0.29) ** 2, rel=0.02)
+
+
 class TestGnss:
     """GNSS channels: reports, rejection reasons, gating, dry runs."""
 
