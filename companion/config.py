@@ -152,9 +152,9 @@ SCHEMA: tuple[Key, ...] = (
     Key("inputs", "imu_timeout_s", float, 0.5, "s", "IMU silence (host time) after which estimates stop",
         0.05, 10, param="NAV_IMU_TOUT"),
     Key("inputs", "stream_timeout_s", float, 2.0, "s", "silence after which a stream is requested again", 0.2, 60),
-    Key("inputs", "max_imu_gap_s", float, 1.0, "s",
-        "IMU gap (sensor time) over which the filter is re-initialised instead of predicting across it",
-        0.05, 60),
+    Key("inputs", "max_imu_gap_s", float, 0.2, "s",
+        "IMU gap (sensor time) not predicted over in one step: with GNSS trusted the filter restarts from "
+        "the next fix, in an outage the gap is bridged in nominal steps", 0.02, 60),
     # --- frames ------------------------------------------------------------------------------
     Key("frames", "convention", str, "auto", "",
         "local-frame convention: auto (ardupilot for ArduPilot, wgs84 otherwise), ardupilot, wgs84",
@@ -193,6 +193,13 @@ SCHEMA: tuple[Key, ...] = (
     Key("filter", "attitude_yaw_noise_rad", float, 0.0, "rad",
         "yaw noise (1 sigma) of the autopilot's attitude as a measurement; 0 = preset", 0, 3,
         param="NAV_ATT_YNSE"),
+    Key("filter", "min_pos_sigma_m", float, 0.2, "m",
+        "floor on the receiver's reported position accuracy (h_acc/v_acc) used as GNSS noise; an RTK "
+        "1 cm is real, but the inertial model is not consistent to 1 cm, and the gate would fail on it",
+        0.001, 100, param="NAV_MIN_PSIG"),
+    Key("filter", "min_vel_sigma_mps", float, 0.1, "m/s",
+        "floor on the receiver's reported speed accuracy (vel_acc) used as GNSS velocity noise", 0.001, 20,
+        param="NAV_MIN_VSIG"),
     Key("filter", "fuse_attitude", bool, True, "", "fuse the autopilot's ATTITUDE(_QUATERNION) as y^q"),
     Key("filter", "gps_velocity", str, "horizontal", "",
         "GPS_RAW_INT velocity: horizontal (vel/cog fused; vertical = the filter's own prediction, i.e. no "
@@ -213,6 +220,9 @@ SCHEMA: tuple[Key, ...] = (
         0.1, 60, param="NAV_GPS_TOUT"),
     Key("outage", "gate_probability", float, 0.9999, "",
         "chi-square gate on the GNSS innovations (probability of a consistent fix passing)", 0.5, 0.9999999),
+    Key("outage", "init_grace_s", float, 3.0, "s",
+        "after a fresh start of the filter, GNSS is fused without the gate for this long (convergence)",
+        0, 60),
     Key("outage", "gate_failures", int, 5, "fixes", "consecutive gate failures that declare an outage",
         1, 1000, param="NAV_GATE_FAILS"),
     Key("outage", "recover_s", float, 5.0, "s", "consistent gated fixes needed before GNSS is trusted again",

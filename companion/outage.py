@@ -172,6 +172,11 @@ class OutageDetector:
             return d.transitions
         return []
 
+    def touch(self, t_us: int) -> None:
+        """The sensor clock jumped (an IMU gap, a time-base step): restart the no-GPS timeout from ``t_us``."""
+        if self.last_fix_us is not None:
+            self.last_fix_us = max(self.last_fix_us, t_us)
+
     def restart(self) -> None:
         """Forget everything (autopilot reboot): back to WAITING."""
         self.__init__(self.cfg)  # type: ignore[misc]

@@ -90,6 +90,8 @@ Emit = Callable[[str, Any], None]
 # NAMED_VALUE_FLOAT "MODE" values (read by sitl.replay's live status)
 MODE_VALUE = {Health.NORMAL: 0.0, Health.OUTAGE: 1.0, Health.WAITING: 2.0, Health.RECOVERING: 3.0}
 
+MAX_BRIDGE_US = 1_000_000  # longest IMU gap predicted across (in nominal steps) during an outage
+
 SEV = {"emergency": 0, "alert": 1, "critical": 2, "error": 3, "warning": 4, "notice": 5, "info": 6, "debug": 7}
 
 
@@ -119,6 +121,8 @@ def filter_config_from(cfg: Config, base: FilterConfig | None = None) -> FilterC
         ("filter.gyro_noise_density", "gyro_noise_density"),
         ("filter.attitude_rp_noise_rad", "att_sigma_rp_rad"),
         ("filter.attitude_yaw_noise_rad", "att_sigma_yaw_rad"),
+        ("filter.min_pos_sigma_m", "gnss_min_pos_sigma_m"),
+        ("filter.min_vel_sigma_mps", "gnss_min_vel_sigma_mps"),
     ):
         v = float(cfg[key])
         if v > 0.0:
@@ -178,6 +182,7 @@ class Core:
         for dof in (1, 2, 3):  # scipy's import and first call take a while: not on the estimation path
             self.gate(dof)
         self._next_emit_us: int | None = None
+        self._grace_until_us: int | None = None
         self._last_emit_pos: np.ndarray | None = None
         self.estimates_sent = 0
         # health and source sets
@@ -410,18 +415,27 @@ class Core:
             self.imu_alive = True
             if self.imu_count > 1:
                 self.text("notice", "Nav: IMU stream back, estimates resume")
+        f = self.filter
+        big_gap = f is not None and f.initialized and gap_us > int(self.cfg["inputs.max_imu_gap_s"] * 1e6)
+        if big_gap:
+            self.detector.touch(s.t_us)  # a hole in the sensor clock is not a GNSS silence
         for tr in self.detector.on_time(s.t_us):
             self._transition(tr)
         self._origin_fallback(s.t_us)
-        f = self.filter
         if f is None or not f.initialized:
             self._try_initialize()
             return
-        if gap_us > int(self.cfg["inputs.max_imu_gap_s"] * 1e6):
-            self._drop_filter(f"IMU gap of {gap_us / 1e6:.1f} s")
-            self._try_initialize()
-            return
         try:
+            if big_gap:
+                if self.health is Health.NORMAL or gap_us > MAX_BRIDGE_US:
+                    # GNSS is trusted (or the gap is too long to bridge): start again from the next fix
+                    # (one taken after the gap) rather than predict blind across it
+                    self.counters["imu_gap_restart"] += 1
+                    self._drop_filter(f"IMU gap of {gap_us / 1e6:.2f} s")
+                    self.last_good_fix = None
+                    return
+                # an outage, no GNSS to start from: bridge a short gap (held sample, nominal steps)
+                self._bridge_gap(f, s, gap_us)
             f.predict(s)
         except FilterFault as exc:
             self._filter_fault(exc)
@@ -431,6 +445,16 @@ class Core:
             if self.health is Health.NORMAL and self.ekf_switching:
                 self._ekf_source(int(self.cfg["ekf_source.normal_set"]), "GNSS trusted again")
         self._maybe_emit(s.t_us, host_us)
+
+    def _bridge_gap(self, f: NavFilter, s: ImuSample, gap_us: int) -> None:
+        """Predict across an IMU gap in nominal steps with the sample after it held (zero-order hold)."""
+        dt_us = int(self._imu_dt_us) if self._imu_dt_us > 0 else 10_000
+        n = min(gap_us // max(dt_us, 1), 2000)
+        t0 = s.t_us - gap_us
+        for k in range(1, int(n)):
+            f.predict(ImuSample(t0 + k * dt_us, s.acc_body_mps2, s.gyro_body_radps))
+        self.counters["imu_gap_bridged"] += 1
+        self.log.warning("imu_gap_bridged", gap_s=round(gap_us / 1e6, 3), steps=int(n))
 
     # -------------------------------------------------------------------- attitude
     def _on_mav_attitude(self, msg: Any) -> None:
@@ -524,11 +548,19 @@ class Core:
         if not d.fuse:
             return
         ffix = self._fix_for_filter(fix, f)
+        grace = self._grace_until_us is not None and fix.t_us < self._grace_until_us
         try:
-            reports = f.update_gnss(ffix, gate_nis=self.gate(3))
+            # just after a fresh start the filter converges (attitude, biases): fuse without the gate and
+            # do not hold its own transient against the GNSS
+            reports = f.update_gnss(ffix, gate_nis=None if grace else self.gate(3))
         except FilterFault as exc:
             self._filter_fault(exc)
             return
+        if grace:
+            self._gate_outcome(reports)  # diagnostics (NIS) only
+            return
+        if all(r.reason == "stale" for r in reports) and fix.t_us > f.t_us:
+            return  # the fix is ahead of the filter (the IMU is late or stopped): not the GNSS's fault
         passed, detail = self._gate_outcome(reports)
         d2 = self.detector.gate_result(fix.t_us, passed, detail)
         for tr in d2.transitions:
@@ -630,8 +662,10 @@ class Core:
         rot = rot_ned_from_body(att.q_ned_from_body_wxyz)
         lever = np.array([self.cfg["frames.lever_arm_x_m"], self.cfg["frames.lever_arm_y_m"],
                           self.cfg["frames.lever_arm_z_m"]], dtype=float)
-        pos = fix.pos_ned_m - rot @ lever
         vel = np.zeros(3) if fix.vel_ned_mps is None else np.nan_to_num(fix.vel_ned_mps, nan=0.0)
+        # the fix is older than the IMU sample we start at (its age plus the gap to this sample)
+        age_s = (t - fix.t_us) * 1e-6 + (fix.age_s if math.isfinite(fix.age_s) else 0.0)
+        pos = fix.pos_ned_m - rot @ lever + vel * age_s
         try:
             f.initialize(t, pos, vel, att.q_ned_from_body_wxyz)
         except ValueError as exc:
@@ -640,6 +674,7 @@ class Core:
         had_filter = self.last_state is not None
         self.filter = f
         self._next_emit_us = t
+        self._grace_until_us = t + int(self.cfg["outage.init_grace_s"] * 1e6)
         if had_filter:
             self.reset_counter += 1
             self._last_emit_pos = None
