@@ -77,6 +77,18 @@ class TestHealthy:
         err = vel - f.gnss_truth.vel_ant_ned_mps[i]
         assert np.std(err[:, 0]) == pytest.approx(0.02, rel=0.15)
 
+    def test_latency_stamps_reports_after_the_solution_time(self) -> None:
+        """With latency_s the report is stamped later than the solution it carries, and says so in age_s."""
+        sc = load_scenario("cruise-jam15")
+        sc2 = dataclasses.replace(sc, gnss=dataclasses.replace(sc.gnss, latency_s=0.1), outages=())
+        f = simulate(sc2, 1)
+        g = f.gnss[600]  # 30 s in, flying at 8 m/s
+        assert g.t_us == f.t0_us + 30_100_000 and g.age_s == pytest.approx(0.1)
+        kin = f.kinematics(np.array([g.t_us - 100_000]))
+        ant = kin.pos_ned_m[0] + kin.rot_ned_from_body[0] @ f.lever_arm_body_m
+        pos = fix_from_geodetic(f.origin, g).pos_ned_m
+        assert pos is not None and np.linalg.norm(pos - ant) < 0.1
+
 
 class TestOutageProfiles:
     def test_dop_rises_and_noise_grows_before_the_loss(self) -> None:
