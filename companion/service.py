@@ -133,7 +133,7 @@ def filter_config_from(cfg: Config, base: FilterConfig | None = None) -> FilterC
 class Core:
     """Sans-I/O service core (see the module docstring)."""
 
-    def __init__(self, cfg: Config, log: Any, emit: Emit, notifier: Any = None) -> None:
+    def __init__(self, cfg: Config, log: Any, emit: Emit, notifier: Any = None, reset_counter_start: int = 0) -> None:
         self.cfg = cfg
         self.log = log
         self._emit = emit
@@ -175,7 +175,9 @@ class Core:
         # estimator
         self.fcfg = filter_config_from(cfg)
         self.filter: NavFilter | None = None
-        self.reset_counter = 0
+        # a restarted service must not repeat the killed one's counter, or the autopilot cannot see the
+        # discontinuity: the service passes a per-start value (companion.service.next_reset_counter)
+        self.reset_counter = int(reset_counter_start) % 256
         self.last_state: NavState | None = None
         self.last_nis: float = math.nan
         self._gate_cache: dict[int, float] = {}
@@ -1041,7 +1043,8 @@ class _Stop(Exception):
 class Service:
     """The asyncio service: links, routing, recorder, core, signals (see the module docstring)."""
 
-    def __init__(self, cfg: Config, log: Any, *, notifier: Any = None, recorder: Any = None) -> None:
+    def __init__(self, cfg: Config, log: Any, *, notifier: Any = None, recorder: Any = None,
+                 reset_counter_start: int | None = None) -> None:
         from companion.links import Link
 
         self.cfg = cfg
@@ -1050,7 +1053,8 @@ class Service:
         self.recorder = recorder
         self.stop_event = asyncio.Event()
         self.queue = DropOldestQueue(int(cfg["link.queue_size"]))
-        self.core = Core(cfg, log, self._emit, notifier)
+        start = next_reset_counter(cfg) if reset_counter_start is None else reset_counter_start
+        self.core = Core(cfg, log, self._emit, notifier, reset_counter_start=start)
         self.links: dict[str, Link] = {}
         self._parsers: dict[str, Any] = {}
         for name in ("autopilot", "gcs"):
@@ -1238,6 +1242,25 @@ class Service:
 
     def stop(self) -> None:
         self.stop_event.set()
+
+
+def next_reset_counter(cfg: Config) -> int:
+    """The reset_counter this start begins with: one more than the last start's (kept next to the flight
+    record), or random when there is no writable record folder. Never the same as the previous run's."""
+    import os
+    from pathlib import Path
+
+    if cfg["recorder.enabled"]:
+        path = Path(cfg["recorder.folder"]) / ".reset_counter"
+        try:
+            last = int(path.read_text().strip() or "0") if path.exists() else int.from_bytes(os.urandom(1), "big")
+            value = (last + 1) % 256
+            path.parent.mkdir(parents=True, exist_ok=True)
+            path.write_text(f"{value}\n")
+            return value
+        except (OSError, ValueError):
+            pass
+    return int.from_bytes(os.urandom(1), "big")
 
 
 def local_port(service: Service, name: str = "autopilot") -> int | None:

@@ -286,3 +286,16 @@ class TestLiveTuning:
         assert f.config.acc_noise_density == pytest.approx(0.05)
         b.run(1.0)
         assert b.vpe()[-1].reset_counter == 0
+
+
+class TestResetCounterAcrossStarts:
+    """A restarted service starts from a different reset_counter than the previous run."""
+
+    def test_persisted_next_to_the_record(self, tmp_path: Any) -> None:
+        """Three starts on one record folder: three successive counters (mod 256)."""
+        from companion.service import next_reset_counter
+
+        cfg = build_config(None, {"recorder.folder": str(tmp_path)})
+        a, b, c = (next_reset_counter(cfg) for _ in range(3))
+        assert b == (a + 1) % 256 and c == (b + 1) % 256
+        assert (tmp_path / ".reset_counter").read_text().strip() == str(c)

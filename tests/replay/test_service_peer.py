@@ -229,7 +229,7 @@ async def start_service(
         overrides["link.gcs"] = "udpin:127.0.0.1:0"
     cfg = build_config(None, overrides, extra)
     log = NullLog()
-    svc = Service(cfg, log)
+    svc = Service(cfg, log, reset_counter_start=0)
     return svc, log
 
 
