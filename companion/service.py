@@ -33,8 +33,16 @@ Behaviour (issue 4; protocols.md sections 1, 2 and 6):
   flies on external navigation), and only after ``outage.recover_s`` of consistent fixes plus
   ``ekf_source.guard_s`` does MAV_CMD_SET_EKF_SOURCE_SET switch the autopilot back.
 - Estimates (VISION_POSITION_ESTIMATE, VISION_SPEED_ESTIMATE, optionally ODOMETRY) are stamped with
-  the IMU sample time, at ``output.rate_hz`` of sensor time, from the moment the filter runs, through
-  outages; never when the IMU stream has stopped (host time) and never non-finite.
+  the IMU sample time, at ``output.rate_hz`` of sensor time (so at most the IMU rate), from the moment
+  the filter runs, through outages; never when the IMU stream has stopped (host time) and never
+  non-finite. reset_counter increments on every filter (re)start, reset and origin change, and when two
+  successive estimates differ by more than ``output.jump_reset_m``; each start of the service begins
+  one above the previous start's value (kept next to the flight record).
+- Gating: reported receiver accuracies are floored (``filter.min_pos_sigma_m``/``min_vel_sigma_mps``)
+  before they become R, and for ``outage.init_grace_s`` after a fresh start fixes are fused ungated and
+  not counted, so the filter's own convergence is not mistaken for bad GNSS.
+- IMU gaps over ``inputs.max_imu_gap_s``: with GNSS trusted the filter restarts from the next fix;
+  in an outage gaps up to 1 s are bridged in nominal steps (held sample), longer ones stop estimates.
 """
 
 from __future__ import annotations
