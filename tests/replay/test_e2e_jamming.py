@@ -20,11 +20,11 @@ pytestmark = [pytest.mark.e2e, pytest.mark.slow]
 
 SCENARIO = "hover-jam15"
 SPEED = 4.0
-# Set from the measured figure with margin (see docs/replay.md): the horizontal error at the end of the
-# 15 s outage, the RMS over it, and the error in normal periods.
-MAX_OUTAGE_H_RMS_M = 3.0
-MAX_OUTAGE_H_END_M = 6.0
-MAX_NORMAL_H_RMS_M = 1.5
+# Set from the measured figure with margin (docs/replay.md): on hover-jam15 seed 2 the service measured
+# 0.54 m RMS and 1.21 m at the end of the 15 s outage, 0.10 m horizontal in normal periods (2026-12-13).
+MAX_OUTAGE_H_RMS_M = 1.5
+MAX_OUTAGE_H_END_M = 3.0
+MAX_NORMAL_H_RMS_M = 0.5
 
 
 @pytest.fixture(scope="module")
@@ -67,7 +67,7 @@ class TestJammingEpisode:
     def test_estimates_are_in_the_autopilot_frame(self, replay: ReplayResult) -> None:
         """Away from outages the estimate sits on the truth in the autopilot's local frame."""
         assert replay.score.normal_h_rms_m < MAX_NORMAL_H_RMS_M
-        assert replay.score.normal_v_rms_m < 2 * MAX_NORMAL_H_RMS_M
+        assert replay.score.normal_v_rms_m < 3 * MAX_NORMAL_H_RMS_M
 
     def test_outage_error_is_bounded(self, replay: ReplayResult) -> None:
         """Horizontal error over the 15 s outage stays under the threshold set from the measured run."""
