@@ -50,7 +50,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 # ============================================================================ input building
-class _Bytes:
+class InputBytes:
     """Consumes the fuzzer's input as the source of every choice (deterministic for one input)."""
 
     def __init__(self, data: bytes) -> None:
@@ -83,7 +83,7 @@ class _Bytes:
         return float(struct.unpack("<d", self.take(8).ljust(8, b"\0"))[0])
 
 
-def mutate(stream: bytes, b: _Bytes) -> bytes:
+def mutate(stream: bytes, b: InputBytes) -> bytes:
     """Bit flips, truncation, duplicated slices, chosen by the input's bytes."""
     buf = bytearray(stream)
     for _ in range(b.u8() % 4):
@@ -97,7 +97,7 @@ def mutate(stream: bytes, b: _Bytes) -> bytes:
     return bytes(buf)
 
 
-def _xbus_stream(b: _Bytes) -> bytes:
+def _xbus_stream(b: InputBytes) -> bytes:
     from companion.drivers import xbus
 
     out = bytearray()
@@ -121,7 +121,7 @@ def _xbus_stream(b: _Bytes) -> bytes:
     return mutate(bytes(out), b)
 
 
-def _novatel_stream(b: _Bytes) -> bytes:
+def _novatel_stream(b: InputBytes) -> bytes:
     from companion.drivers import novatel as nv
 
     out = bytearray()
@@ -144,7 +144,7 @@ def _novatel_stream(b: _Bytes) -> bytes:
     return mutate(bytes(out), b)
 
 
-def _nmea_stream(b: _Bytes) -> bytes:
+def _nmea_stream(b: InputBytes) -> bytes:
     from companion.drivers.nmea import sentence
 
     out = bytearray()
@@ -167,12 +167,12 @@ def _nmea_stream(b: _Bytes) -> bytes:
     return mutate(bytes(out), b)
 
 
-_MAV_KINDS = ("HIGHRES_IMU", "ATTITUDE_QUATERNION", "ATTITUDE", "GPS_RAW_INT", "GPS2_RAW", "SCALED_IMU", "RAW_IMU",
+MAV_KINDS = ("HIGHRES_IMU", "ATTITUDE_QUATERNION", "ATTITUDE", "GPS_RAW_INT", "GPS2_RAW", "SCALED_IMU", "RAW_IMU",
               "GPS_GLOBAL_ORIGIN", "SYSTEM_TIME", "TIMESYNC", "HEARTBEAT", "COMMAND_ACK", "COMMAND_LONG", "PARAM_SET",
               "PARAM_REQUEST_READ", "PARAM_REQUEST_LIST", "STATUSTEXT")
 
 
-def mav_message(mav: Any, kind: str, b: _Bytes) -> Any:
+def mav_message(mav: Any, kind: str, b: InputBytes) -> Any:
     """One message of ``kind`` with field values from the input (floats hostile, ints within their type)."""
     cls = getattr(sys.modules[type(mav).__module__], f"MAVLink_{kind.lower()}_message")
     args: list[Any] = []
@@ -202,25 +202,36 @@ def mav_message(mav: Any, kind: str, b: _Bytes) -> Any:
     return cls(*args)
 
 
-def _mavlink_stream(b: _Bytes, mav: Any) -> bytes:
+def mav_decoders() -> dict[str, Any]:
+    """The companion.mavio decoder of each input message kind (they decode or raise DecodeError)."""
+    from companion import mavio
+
+    return {
+        "HIGHRES_IMU": mavio.decode_imu, "SCALED_IMU": mavio.decode_imu, "RAW_IMU": mavio.decode_imu,
+        "ATTITUDE_QUATERNION": mavio.decode_attitude, "ATTITUDE": mavio.decode_attitude,
+        "GPS_RAW_INT": mavio.decode_gps, "GPS2_RAW": mavio.decode_gps, "GPS_GLOBAL_ORIGIN": mavio.decode_origin,
+    }
+
+
+def _mavlink_stream(b: InputBytes, mav: Any) -> bytes:
     try:
         return _mavlink_frames(b, mav)
     except (ValueError, TypeError, OverflowError, struct.error):  # the generator's limits, not the service's
         return b.data
 
 
-def _mavlink_frames(b: _Bytes, mav: Any) -> bytes:
+def _mavlink_frames(b: InputBytes, mav: Any) -> bytes:
     out = bytearray()
     while b.left() > 2 and len(out) < 3000:
         k = b.u8() % 4
         if k == 0:
             out += b.take(b.u8() % 40)
         elif k == 1:  # a message with a wrong length byte (absurd length), checksum recomputed or not
-            frame = bytearray(mav_message(mav, _MAV_KINDS[b.u8() % len(_MAV_KINDS)], b).pack(mav))
+            frame = bytearray(mav_message(mav, MAV_KINDS[b.u8() % len(MAV_KINDS)], b).pack(mav))
             frame[1] = b.u8()
             out += frame
         else:
-            out += mav_message(mav, _MAV_KINDS[b.u8() % len(_MAV_KINDS)], b).pack(mav)
+            out += mav_message(mav, MAV_KINDS[b.u8() % len(MAV_KINDS)], b).pack(mav)
     return mutate(bytes(out), b)
 
 
@@ -235,7 +246,7 @@ def _make_target(name: str) -> Any:
 
     if name == "xbus":
         def one(data: bytes) -> None:
-            stream = data[1:] if not data or data[0] < 128 else _xbus_stream(_Bytes(data[1:]))
+            stream = data[1:] if not data or data[0] < 128 else _xbus_stream(InputBytes(data[1:]))
             for any_bid in (False, True):
                 p = xbus.XbusParser(any_bid=any_bid)
                 for i in range(0, len(stream), 512):
@@ -244,7 +255,7 @@ def _make_target(name: str) -> Any:
         return one
     if name == "novatel":
         def one(data: bytes) -> None:
-            stream = data[1:] if not data or data[0] < 128 else _novatel_stream(_Bytes(data[1:]))
+            stream = data[1:] if not data or data[0] < 128 else _novatel_stream(InputBytes(data[1:]))
             p = nv.NovatelParser()
             for i in range(0, len(stream), 512):
                 p.feed(stream[i : i + 512])
@@ -252,7 +263,7 @@ def _make_target(name: str) -> Any:
         return one
     if name == "nmea":
         def one(data: bytes) -> None:
-            stream = data[1:] if not data or data[0] < 128 else _nmea_stream(_Bytes(data[1:]))
+            stream = data[1:] if not data or data[0] < 128 else _nmea_stream(InputBytes(data[1:]))
             for strict in (True, False):
                 p = NmeaParser(require_checksum=strict)
                 for i in range(0, len(stream), 256):
@@ -296,14 +307,10 @@ def _mavlink_target() -> Any:
         core.on_message(mav2.MAVLink(None).parse_buffer(m.pack(ap))[0], host[0])
     gen = mav2.MAVLink(None, srcSystem=1, srcComponent=1)
 
-    decoders: dict[str, Any] = {
-        "HIGHRES_IMU": mavio.decode_imu, "SCALED_IMU": mavio.decode_imu, "RAW_IMU": mavio.decode_imu,
-        "ATTITUDE_QUATERNION": mavio.decode_attitude, "ATTITUDE": mavio.decode_attitude,
-        "GPS_RAW_INT": mavio.decode_gps, "GPS2_RAW": mavio.decode_gps, "GPS_GLOBAL_ORIGIN": mavio.decode_origin,
-    }
+    decoders = mav_decoders()
 
     def one(data: bytes) -> None:
-        stream = data[1:] if not data or data[0] < 128 else _mavlink_stream(_Bytes(data[1:]), gen)
+        stream = data[1:] if not data or data[0] < 128 else _mavlink_stream(InputBytes(data[1:]), gen)
         parser = mav2.MAVLink(None, srcSystem=0, srcComponent=0)
         parser.robust_parsing = True
         for i in range(0, len(stream), 280):  # datagram-sized pieces, as the UDP link delivers them
