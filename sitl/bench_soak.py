@@ -26,6 +26,7 @@ from __future__ import annotations
 
 import argparse
 import asyncio
+import gc
 import json
 import math
 import sys
@@ -153,6 +154,25 @@ def periods(outages: list[tuple[int, int]], t0: int, t1: int, settle_us: int = 2
     return out
 
 
+def _health_fraction(log: Path, t0_us: int, t1_us: int) -> str:
+    """Share of the flight in each GNSS health state, from the service's ``gnss_health`` log lines."""
+    spans: dict[str, float] = {}
+    state, since = "waiting", t0_us
+    for line in log.read_text(errors="replace").splitlines():
+        try:
+            r = json.loads(line)
+        except ValueError:
+            continue
+        if r.get("event") != "gnss_health" or r.get("old") == r.get("new"):
+            continue
+        t = int(r.get("t_us", since))
+        spans[state] = spans.get(state, 0.0) + max(0, t - since)
+        state, since = str(r.get("new")), t
+    spans[state] = spans.get(state, 0.0) + max(0, t1_us - since)
+    total = max(1.0, sum(spans.values()))
+    return ", ".join(f"{k} {100 * v / total:.1f} %" for k, v in sorted(spans.items()))
+
+
 def run(args: argparse.Namespace) -> int:
     import numpy as np
 
@@ -175,6 +195,12 @@ def run(args: argparse.Namespace) -> int:
     rec = out / "record"
     rec.mkdir(exist_ok=True)
     port = free_udp_port()
+    # The replay holds ~10^6 message objects: a full cyclic-GC pass over them stalls the player for
+    # seconds, and the catch-up burst overflows the service's socket buffer (tens of seconds of IMU
+    # lost). Freeze what exists and collect no more during the replay (this process only).
+    gc.collect()
+    gc.freeze()
+    gc.disable()
     proc = spawn_service(port, rec)
     sampler = _Sampler(proc.pid, *inp.span_us)
     wall0 = time.monotonic()
@@ -182,6 +208,7 @@ def run(args: argparse.Namespace) -> int:
         res = asyncio.run(run_online(inp, "127.0.0.1", port, speed=args.speed, live=sampler, tail_s=5.0))  # type: ignore[arg-type]
     finally:
         code = stop_service(proc, timeout_s=30.0)
+        gc.enable()
     wall = time.monotonic() - wall0
     counters: dict[str, Any] = {}
     for line in (rec / "service.log").read_text(errors="replace").splitlines():
@@ -192,8 +219,9 @@ def run(args: argparse.Namespace) -> int:
         if r.get("event") == "service_stop":
             counters = r
     est = res.estimates
-    eh, _ = errors(inp, est)
+    eh, ev = errors(inp, est)
     t0, t1 = inp.span_us
+    health = _health_fraction(rec / "service.log", t0, t1)
     # memory
     rss = np.array(sampler.rss, dtype=float).reshape(-1, 2)
     warm_s = min(600.0, 0.1 * (t1 - t0) / 1e6)
@@ -211,10 +239,12 @@ def run(args: argparse.Namespace) -> int:
         sig = est.pos_sigma_m[m]
         sig = sig[np.isfinite(sig)]
         e = eh[m][np.isfinite(eh[m])]
+        v = ev[m][np.isfinite(ev[m])]
         nan = math.nan
         rows.append(((a - t0) / 60e6, (b - t0) / 60e6, float(np.sqrt(np.mean(e**2))) if e.size else nan,
                      float(np.median(sig)) if sig.size else nan, float(np.percentile(sig, 99)) if sig.size else nan,
-                     float(sig.max()) if sig.size else nan))
+                     float(sig.max()) if sig.size else nan, float(np.sqrt(np.mean(v**2))) if v.size else nan,
+                     float(np.max(v)) if v.size else nan, int(np.sum(np.diff(est.reset_counter[m]) != 0))))
     clean = rows[0][2] if rows else math.nan
     sig_ref = rows[0][5] if rows else math.nan
     tlogs = sorted(rec.glob("*.tlog"))
@@ -236,18 +266,21 @@ def run(args: argparse.Namespace) -> int:
     keys = ("dropped", "imu_gap", "handler_error", "filter_fault", "bad_data", "estimates", "rx_messages")
     print(f"| service counters at exit | {', '.join(f'{k}={counters.get(k, 0)}' for k in keys)} | dropped=0 |")
     print("\nGNSS-normal periods (20 s settle after each outage):\n")
-    print("| period | from min | to min | H rms m | vs first | sigma median m | sigma p99 m | sigma max m |")
-    print("|---|---|---|---|---|---|---|---|")
-    for i, (p_from, p_to, p_err, med, p99, mx) in enumerate(rows, 1):
-        print(f"| {i} | {p_from:.1f} | {p_to:.1f} | {p_err:.3f} | {p_err / clean:.2f}x | {med:.3f} | {p99:.3f} "
-              f"| {mx:.3f} |")
+    print("| period | from min | to min | H rms m | vs first | V rms m | V max m | sigma median m | sigma p99 m "
+          "| sigma max m | resets |")
+    print("|---|---|---|---|---|---|---|---|---|---|---|")
+    for i, (p_from, p_to, p_err, med, p99, mx, v_rms, v_max, n_res) in enumerate(rows, 1):
+        print(f"| {i} | {p_from:.1f} | {p_to:.1f} | {p_err:.3f} | {p_err / clean:.2f}x | {v_rms:.2f} | {v_max:.1f} "
+              f"| {med:.3f} | {p99:.3f} | {mx:.3f} | {n_res} |")
+    print(f"\nGNSS health by sensor time (from the service's transitions): {health}")
     print("\nOutages:\n")
     print("| start min | dur s | H rms m | H end m | H max m | reconverge s |")
     print("|---|---|---|---|---|---|")
     for o in s.outages:
         print(f"| {(o.start_s - t0 / 1e6) / 60:.1f} | {o.duration_s:.0f} | {o.h_rms_m:.2f} | {o.h_end_m:.2f} "
               f"| {o.h_max_m:.2f} | {o.reconverge_s:.1f} |")
-    back = all(r[2] <= 1.5 * clean + 0.05 for r in rows[1:])
+    v_clean = rows[0][6] if rows else math.nan
+    back = all(r[2] <= 1.5 * clean + 0.05 and r[6] <= 1.5 * v_clean + 0.1 for r in rows[1:])
     bounded = all(r[5] <= 3.0 * sig_ref for r in rows[1:])
     verdict = {"memory_ok": bool(growth_max < 5.0), "record_complete": n_rec == n_rx, "error_back": back,
                "sigma_bounded": bounded, "finite": s.nonfinite == 0, "exit_ok": code == 0}
