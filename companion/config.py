@@ -240,7 +240,8 @@ SCHEMA: tuple[Key, ...] = (
     Key("output", "attitude_sigma_floor_rad", float, 0.01, "rad",
         "smallest attitude sigma written into the covariance (keeps it finite and positive)", 0, 3),
     Key("output", "jump_reset_m", float, 1.0, "m",
-        "a position step larger than this between two estimates increments reset_counter", 0.1, 10000),
+        "a position step between two estimates that their velocities do not explain by more than this "
+        "increments reset_counter", 0.1, 10000),
     # --- EKF source-set switching ------------------------------------------------------------
     Key("ekf_source", "switch", str, "auto", "",
         "send MAV_CMD_SET_EKF_SOURCE_SET on outage entry/exit: auto (when ArduPilot), on, off",

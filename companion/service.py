@@ -36,8 +36,8 @@ Behaviour (issue 4; protocols.md sections 1, 2 and 6):
   the IMU sample time, at ``output.rate_hz`` of sensor time (so at most the IMU rate), from the moment
   the filter runs, through outages; never when the IMU stream has stopped (host time) and never
   non-finite. reset_counter increments on every filter (re)start, reset and origin change, and when two
-  successive estimates differ by more than ``output.jump_reset_m``; each start of the service begins
-  one above the previous start's value (kept next to the flight record).
+  successive estimates differ by more than their velocities explain by ``output.jump_reset_m``; each
+  start of the service begins one above the previous start's value (kept next to the flight record).
 - Gating: reported receiver accuracies are floored (``filter.min_pos_sigma_m``/``min_vel_sigma_mps``)
   before they become R, and for ``outage.init_grace_s`` after a fresh start fixes are fused ungated and
   not counted, so the filter's own convergence is not mistaken for bad GNSS.
@@ -194,6 +194,7 @@ class Core:
         self._next_emit_us: int | None = None
         self._grace_until_us: int | None = None
         self._last_emit_pos: np.ndarray | None = None
+        self._last_emit_tv: tuple[int, np.ndarray] = (0, np.zeros(3))
         self.estimates_sent = 0
         # health and source sets
         self.detector = OutageDetector(self._outage_config())
@@ -210,6 +211,8 @@ class Core:
         self._next_timesync_us = 0
         self._next_stats_us = 0
         self._last_watchdog_us = 0
+        # set by Service: input queued but not consumed (then the ticker must not feed the watchdog)
+        self.input_stalled: Callable[[int], bool] = lambda host_us: False
         self._imu_back_run = 0
         self._imu_dt_us = 0.0  # smoothed IMU interval (sensor time), for counting lost samples
         self.host_us = 0  # the latest host time the core was given (it never reads a clock itself)
@@ -691,8 +694,6 @@ class Core:
         self.log.info("filter_initialized", t_us=t, pos_ned_m=[round(float(v), 2) for v in pos],
                       reset_counter=self.reset_counter)
         self.text("info", "Nav: estimator initialised" if not had_filter else "Nav: estimator re-initialised")
-        if self.notifier is not None:
-            self.notifier.status("estimating")
 
     def _drop_filter(self, why: str) -> None:
         if self.filter is not None:
@@ -754,8 +755,6 @@ class Core:
     # -------------------------------------------------------------------- health transitions
     def _transition(self, tr: Transition) -> None:
         self.log.info("gnss_health", old=tr.old.value, new=tr.new.value, reason=tr.reason, t_us=tr.t_us)
-        if self.notifier is not None:
-            self.notifier.status(f"GNSS {tr.new.value}: {tr.reason}")
         f = self.filter
         if tr.old is tr.new:
             self.text("notice", f"Nav: {tr.reason}")
@@ -841,12 +840,9 @@ class Core:
 
     # -------------------------------------------------------------------- outputs
     def _watchdog(self, host_us: int) -> None:
-        """WATCHDOG=1 from the estimation path (IMU processing) or, while no IMU flows, from the ticker.
-
-        Both run on the event loop's one thread, so a wedged filter or loop stops both; waiting for an
-        autopilot (or a GPS fix at boot) is not a failure and keeps the watchdog fed.
-        """
-        if self.notifier is not None and host_us - self._last_watchdog_us > 500_000:
+        """WATCHDOG=1 from the estimation path (each IMU sample taken) or, while no IMU flows and no input
+        waits unconsumed, from the ticker: the rule is in companion/notify.py's docstring."""
+        if self.notifier is not None and host_us - self._last_watchdog_us >= self.notifier.watchdog_period_us:
             self._last_watchdog_us = host_us
             self.notifier.watchdog()
 
@@ -864,12 +860,18 @@ class Core:
             self.reject("nonfinite_estimate")
             self._filter_fault(FilterFault("state", "non-finite state"))
             return
-        if self._last_emit_pos is not None and float(np.linalg.norm(st.pos_ned_m - self._last_emit_pos)) > float(
-            self.cfg["output.jump_reset_m"]
-        ):
-            self.reset_counter += 1
-            self.log.warning("position_jump", reset_counter=self.reset_counter)
+        if self._last_emit_pos is not None:
+            # a jump is the part of the step the velocity does not explain (a plane at 20 m/s moves 0.7 m
+            # between two 30 Hz estimates without any jump)
+            last_t, last_vel = self._last_emit_tv
+            dt_s = (st.t_us - last_t) * 1e-6
+            unexplained = st.pos_ned_m - self._last_emit_pos - 0.5 * (st.vel_ned_mps + last_vel) * dt_s
+            if float(np.linalg.norm(unexplained)) > float(self.cfg["output.jump_reset_m"]):
+                self.reset_counter += 1
+                self.log.warning("position_jump", reset_counter=self.reset_counter,
+                                 jump_m=round(float(np.linalg.norm(unexplained)), 2))
         self._last_emit_pos = st.pos_ned_m.copy()
+        self._last_emit_tv = (st.t_us, st.vel_ned_mps.copy())
         self.last_state = st
         out = Outputs(
             vision_position=bool(self.cfg["output.vision_position"]),
@@ -895,7 +897,7 @@ class Core:
             self.imu_alive = False
             self.text("warning", "Nav: IMU stream stopped, estimates stopped")
             self._request_streams(host_us, force=True)
-        if not self.imu_alive:
+        if not self.imu_alive and not self.input_stalled(host_us):
             self._watchdog(host_us)
         self._ekf_retry(host_us)
         if self.ap_sysid is not None:
@@ -1063,6 +1065,7 @@ class Service:
         self.queue = DropOldestQueue(int(cfg["link.queue_size"]))
         start = next_reset_counter(cfg) if reset_counter_start is None else reset_counter_start
         self.core = Core(cfg, log, self._emit, notifier, reset_counter_start=start)
+        self.core.input_stalled = self._input_stalled
         self.links: dict[str, Link] = {}
         self._parsers: dict[str, Any] = {}
         for name in ("autopilot", "gcs"):
@@ -1160,9 +1163,18 @@ class Service:
                     core.counters["handler_error"] += 1
                     self.log.exception("handler_error", message=m.get_type(), error=str(exc))
 
+    def _input_stalled(self, host_us: int) -> bool:
+        """The oldest queued input has waited over notify.STALL_US: the estimation path is not consuming."""
+        from companion.notify import STALL_US
+
+        return len(self.queue) > 0 and host_us - int(self.queue._q[0][2]) > STALL_US
+
     async def _ticker(self) -> None:
+        started_s = time.monotonic()
         while True:
             self.core.tick(time.monotonic_ns() // 1000)
+            if self.notifier is not None:  # READY=1 once the links are open, then STATUS= on mode changes
+                self.notifier.on_service_tick(self, started_s, time.monotonic())
             await asyncio.sleep(0.05)
 
     async def _flusher(self) -> None:
@@ -1229,8 +1241,6 @@ class Service:
                 for src in self.sources:
                     tg.create_task(self._source(src), name="source")
                 tg.create_task(self._waiter(), name="stop")
-                if self.notifier is not None:
-                    self.notifier.ready("waiting for the autopilot")
         except* _Stop:
             pass
         finally:
