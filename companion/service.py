@@ -694,6 +694,8 @@ class Core:
         self.log.info("filter_initialized", t_us=t, pos_ned_m=[round(float(v), 2) for v in pos],
                       reset_counter=self.reset_counter)
         self.text("info", "Nav: estimator initialised" if not had_filter else "Nav: estimator re-initialised")
+        if self.notifier is not None:
+            self.notifier.status("estimating")
 
     def _drop_filter(self, why: str) -> None:
         if self.filter is not None:
@@ -755,6 +757,8 @@ class Core:
     # -------------------------------------------------------------------- health transitions
     def _transition(self, tr: Transition) -> None:
         self.log.info("gnss_health", old=tr.old.value, new=tr.new.value, reason=tr.reason, t_us=tr.t_us)
+        if self.notifier is not None:
+            self.notifier.status(f"GNSS {tr.new.value}: {tr.reason}")
         f = self.filter
         if tr.old is tr.new:
             self.text("notice", f"Nav: {tr.reason}")
