@@ -262,6 +262,20 @@ SCHEMA: tuple[Key, ...] = (
     Key("log", "level", str, "info", "", "log level", choices=("debug", "info", "warning", "error")),
     Key("log", "format", str, "auto", "", "auto (console on a terminal, JSON lines otherwise), console, json",
         choices=("auto", "console", "json")),
+    # --- security (docs/security.md) -----------------------------------------------------------
+    Key("security", "gcs_signing_key_file", str, "",
+        "", "MAVLink 2 signing key file for the ground-station link (chmod 600); empty = no signing"),
+    Key("security", "signing_key_format", str, "passphrase", "",
+        "key file content: passphrase (key = sha256 of the one line, as MAVProxy `signing setup` and "
+        "QGroundControl) or raw (exactly 32 bytes)", choices=("passphrase", "raw")),
+    Key("security", "gcs_require_signing", bool, True, "",
+        "with a key: accept only signed GCS traffic (unsigned HEARTBEAT/RADIO_STATUS are counted and "
+        "dropped); false = unsigned accepted except commands, parameter and mission writes"),
+    Key("security", "gcs_signing_link_id", int, 1, "", "link_id in the signatures the companion sends to the GCS",
+        0, 255),
+    Key("security", "param_sysids", str, "255,vehicle", "",
+        "system ids allowed to set parameters and command the companion: comma-separated ids 1..255, "
+        "`vehicle` = the autopilot's own id; empty = nobody"),
 )
 
 KEYS: dict[str, Key] = {k.path: k for k in SCHEMA}
@@ -389,12 +403,39 @@ def _cross_check(cfg: Config) -> None:
                 parse_url(cfg[key])
             except LinkError as exc:
                 raise ConfigError(f"{key} = {cfg[key]!r}: {exc}") from None
+    parse_sysids(str(cfg["security.param_sysids"]))
+    if cfg["security.gcs_signing_key_file"]:
+        from companion.signing import KeyFileError, key_from_file
+
+        try:
+            key_from_file(cfg["security.gcs_signing_key_file"], cfg["security.signing_key_format"])
+        except KeyFileError as exc:
+            raise ConfigError(f"security.gcs_signing_key_file: {exc}") from None
     for key, kinds in (("inputs.imu", ("mti",)), ("inputs.gps", ("novatel", "nmea"))):
         v = str(cfg[key])
         kind, sep, dev = v.partition(":")
         if v != "mavlink" and (kind not in kinds or not sep or not dev):
             forms = ", ".join(k + ":DEV[:BAUD]" for k in kinds)
             raise ConfigError(f"{key} = {v!r}: expected mavlink or {forms}")
+
+
+def parse_sysids(text: str) -> tuple[frozenset[int], bool]:
+    """``security.param_sysids`` -> (the ids, whether the vehicle's own id is included)."""
+    ids: set[int] = set()
+    vehicle = False
+    for part in text.split(","):
+        item = part.strip().lower()
+        if not item:
+            continue
+        if item == "vehicle":
+            vehicle = True
+        elif item.isdigit() and 1 <= int(item) <= 255:
+            ids.add(int(item))
+        else:
+            raise ConfigError(
+                f"security.param_sysids = {text!r}: {part.strip()!r} is not a system id 1..255 or 'vehicle'"
+            )
+    return frozenset(ids), vehicle
 
 
 def _toml_value(v: Value) -> str:

@@ -93,7 +93,10 @@ class _Datagram(asyncio.DatagramProtocol):
         self.transport = cast(asyncio.DatagramTransport, transport)
 
     def datagram_received(self, data: bytes, addr: tuple[str | Any, int]) -> None:
-        self.link.peer = addr
+        if self.link.hold_peer:  # the service sets the peer once the datagram checks (signing)
+            self.link.rx_addr = addr
+        else:
+            self.link.peer = addr
         self.link._received(data)
 
     def error_received(self, exc: Exception) -> None:  # ICMP port unreachable etc.: keep going
@@ -232,6 +235,9 @@ class Link:
         self.reconnect_min_s = reconnect_min_s
         self.reconnect_max_s = reconnect_max_s
         self.peer: Any = None
+        self.hold_peer = False  # udpin: reply address set by the owner (Link.peer), not by any sender
+        self.rx_addr: Any = None  # udpin: the sender of the datagram being handled
+        self.local_addr: Any = None  # once open, what the socket is bound to: (addr, port); tcpin: a list
         self.connected = False
         self.up = asyncio.Event()
         self.errors = 0
@@ -313,6 +319,7 @@ class Link:
                     raw.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 4 << 20)
             sock = tr.get_extra_info("sockname")
             self.local_port = int(sock[1]) if sock else None
+            self.local_addr = sock
 
             def close_dgram() -> None:
                 self._dgram = None
@@ -327,6 +334,7 @@ class Link:
             server = await loop.create_server(lambda: _Stream(self), s.host, s.port)
             sockets = server.sockets
             self.local_port = int(sockets[0].getsockname()[1]) if sockets else None
+            self.local_addr = [sk.getsockname() for sk in sockets]
             forever: asyncio.Future[None] = loop.create_future()
 
             def close_server() -> None:

@@ -5,14 +5,18 @@ Parameters are the schema keys that carry a ``param`` id (companion/config.py), 
 (ArduPilot convention, MAV_PROTOCOL_CAPABILITY_PARAM_ENCODE_C_CAST): floats as REAL32, integers as
 INT32. A PARAM_SET is validated against the key's range; a refused set leaves the old value, and
 the answer (a PARAM_VALUE with the value in effect) is produced either way, plus the reason.
+An optional ``check(path, value) -> reason`` (the service's: would the filter accept the result?) is
+asked before a value in range is committed; a non-empty reason refuses the set the same way.
+Who may set (``security.param_sysids``) is decided by the caller, which knows the sender.
 """
 
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 from dataclasses import dataclass
 
-from companion.config import SCHEMA, Config, ConfigError, Key
+from companion.config import SCHEMA, Config, ConfigError, Key, Value
 
 MAV_PARAM_TYPE_INT32 = 6
 MAV_PARAM_TYPE_REAL32 = 9
@@ -28,8 +32,9 @@ class ParamValue:
 
 
 class ParamServer:
-    def __init__(self, cfg: Config) -> None:
+    def __init__(self, cfg: Config, check: Callable[[str, Value], str] | None = None) -> None:
         self.cfg = cfg
+        self.check = check
         self.keys: list[Key] = [k for k in SCHEMA if k.param]
         self._by_id = {k.param: i for i, k in enumerate(self.keys)}
 
@@ -68,7 +73,11 @@ class ParamServer:
                 return self._value(i), f"{pid}: {value:g} is not an integer"
             v = int(value)
         try:
-            self.cfg.set(k.path, v)
+            checked = k.validate(v)
+            unsafe = self.check(k.path, checked) if self.check is not None else ""
+            if unsafe:
+                return self._value(i), f"{pid}: {unsafe}"
+            self.cfg.set(k.path, checked)
         except ConfigError as exc:
             why = str(exc).replace(k.path, pid, 1)
             return self._value(i), why

@@ -60,7 +60,7 @@ from typing import Any
 import numpy as np
 from pymavlink.dialects.v20 import ardupilotmega as mav2
 
-from companion.config import Config
+from companion.config import Config, Value, parse_sysids
 from companion.mavio import (
     ATT_TYPES,
     GPS_TYPES,
@@ -147,7 +147,7 @@ class Core:
         self._emit = emit
         self.notifier = notifier
         self.counters: Counter[str] = Counter()
-        self.params = ParamServer(cfg)
+        self.params = ParamServer(cfg, check=self._param_safe)
         self.enc = Encoder(int(cfg["mavlink.sysid"]) or 1, int(cfg["mavlink.compid"]))
         # autopilot identity
         self.ap_sysid: int | None = int(cfg["mavlink.sysid"]) or None
@@ -983,6 +983,30 @@ class Core:
             return True, True
         return tc == self.enc.compid, False
 
+    def _sysid_allowed(self, sysid: int) -> bool:
+        """security.param_sysids: may this system set parameters and command the companion?"""
+        ids, vehicle = parse_sysids(str(self.cfg["security.param_sysids"]))
+        return sysid in ids or (vehicle and self.ap_sysid is not None and sysid == self.ap_sysid)
+
+    def _refuse_sysid(self, kind: str, sysid: int, **kw: Any) -> None:
+        reason = f"{kind.lower()}_sysid_refused"
+        self.reject(reason, sysid=sysid, **kw)
+        n = self.counters[reason]
+        if n == 1 or math.log10(n).is_integer():  # a flood must not become a STATUSTEXT flood
+            self.text("warning", f"Nav: {kind} from sysid {sysid} refused (not in security.param_sysids)")
+
+    def _param_safe(self, path: str, value: Value) -> str:
+        """"" if the filter would accept the configuration with ``path = value``, else why not."""
+        if not (path.startswith("filter.") or path == "outage.dop_threshold"):
+            return ""
+        trial = Config(self.cfg.as_dict())
+        trial.set(path, value, notify=False)
+        try:
+            NavFilter._validate_config(filter_config_from(trial, self.fcfg))
+        except ValueError as exc:
+            return f"refused, the filter would be unsafe: {exc}"
+        return ""
+
     def _on_service_message(self, msg: Any, host_us: int, link: str) -> None:
         kind = msg.get_type()
         if kind == "TIMESYNC":
@@ -1002,6 +1026,12 @@ class Core:
                 self.reject("param_unknown", param=msg.param_id)
                 return
             self.emit(link, self.enc.param_value(pv.param_id, pv.value, pv.param_type, pv.count, pv.index))
+        elif kind == "PARAM_SET" and not self._sysid_allowed(msg.get_srcSystem()):
+            # security.param_sysids: the value stays, the sender is told (PARAM_VALUE + STATUSTEXT)
+            pv = self.params.read(msg.param_id, -1)
+            self._refuse_sysid("PARAM_SET", msg.get_srcSystem(), param=str(msg.param_id)[:16])
+            if pv is not None:
+                self.emit(link, self.enc.param_value(pv.param_id, pv.value, pv.param_type, pv.count, pv.index))
         elif kind == "PARAM_SET":
             pv, why = self.params.set(msg.param_id, float(msg.param_value))
             if pv is None:
@@ -1015,7 +1045,10 @@ class Core:
         elif kind == "COMMAND_LONG" and msg.target_component == self.enc.compid:
             # commands addressed to the companion itself: acknowledge what we support
             result = mav2.MAV_RESULT_UNSUPPORTED
-            if msg.command == mav2.MAV_CMD_REQUEST_MESSAGE and int(msg.param1) == mav2.MAVLINK_MSG_ID_HEARTBEAT:
+            if not self._sysid_allowed(msg.get_srcSystem()):
+                self._refuse_sysid("COMMAND_LONG", msg.get_srcSystem(), command=int(msg.command))
+                result = mav2.MAV_RESULT_DENIED
+            elif msg.command == mav2.MAV_CMD_REQUEST_MESSAGE and int(msg.param1) == mav2.MAVLINK_MSG_ID_HEARTBEAT:
                 self.emit(link, self.enc.heartbeat())
                 result = mav2.MAV_RESULT_ACCEPTED
             self.emit(link, self.enc.command_ack(msg.command, result, msg.get_srcSystem(), msg.get_srcComponent()))
@@ -1083,6 +1116,8 @@ class Service:
             p = mav2.MAVLink(None, srcSystem=0, srcComponent=0)
             p.robust_parsing = True
             self._parsers[name] = p
+        self.signing: dict[str, Any] = {}  # link name -> companion.signing.LinkSigning (docs/security.md)
+        self._setup_security()
         self.sources: list[Any] = []
         self._rx_host_us = 0
         self.latency_us: deque[int] = deque(maxlen=100_000)
@@ -1119,6 +1154,8 @@ class Service:
                 if m.get_srcComponent() == enc.compid and m.get_srcSystem() == enc.sysid:
                     self.core.counters["own_echo"] += 1  # a router looping our own traffic back
                     continue
+                if name in self.signing and not self._admit(name, m):
+                    continue  # refused by signing: not recorded, not routed, not acted on
                 self.rx_messages += 1
                 if rec is not None:
                     rec.write(m.get_msgbuf())
@@ -1137,7 +1174,7 @@ class Service:
             mine, bcast = self.core.addressed_to_us(m)
             if mine and not bcast:
                 return
-        target.send(m.get_msgbuf())
+        self._send(target, m.get_msgbuf())
 
     def _emit(self, dest: str, msg: Any) -> None:
         buf = self.core.enc.pack(msg)
@@ -1148,11 +1185,73 @@ class Service:
             self.recorder.write(buf)
         if dest == "all":
             for link in self.links.values():
-                link.send(buf)
+                self._send(link, buf)
         else:
             one = self.links.get(dest)
             if one is not None:
-                one.send(buf)
+                self._send(one, buf)
+
+    def _send(self, link: Any, buf: bytes) -> None:
+        """Send on one link, signed when the link signs (a frame that cannot be signed goes as it is)."""
+        sec = self.signing.get(link.name)
+        if sec is not None:
+            signed = sec.sign(buf)
+            if signed is None:
+                sec.unsignable_out += 1
+            else:
+                buf = signed
+        link.send(buf)
+
+    # -- security (docs/security.md) -------------------------------------------------------------
+    def _setup_security(self) -> None:
+        from companion.config import ConfigError
+        from companion.signing import KeyFileError, LinkSigning, key_from_file
+
+        for name, link in self.links.items():
+            if link.spec.kind in ("udpin", "tcpin") and link.spec.host in ("0.0.0.0", "::", ""):
+                self.log.warning("link_listens_on_all_interfaces", link=name, url=link.url,
+                                 hint="bind to one address, e.g. udpin:127.0.0.1:PORT (docs/security.md)")
+        path = str(self.cfg["security.gcs_signing_key_file"])
+        if not path or "gcs" not in self.links:
+            return
+        try:
+            key = key_from_file(path, str(self.cfg["security.signing_key_format"]))
+        except KeyFileError as exc:
+            raise ConfigError(f"security.gcs_signing_key_file: {exc}") from None
+        require = bool(self.cfg["security.gcs_require_signing"])
+        self.signing["gcs"] = LinkSigning(key, link_id=int(self.cfg["security.gcs_signing_link_id"]), require=require)
+        del key
+        # with signing required a UDP reply address is taken only from a correctly signed datagram, so an
+        # unsigned sender cannot divert the telemetry to itself
+        self.links["gcs"].hold_peer = require
+        self.log.info("gcs_signing", require=require, link_id=int(self.cfg["security.gcs_signing_link_id"]))
+
+    def _admit(self, name: str, m: Any) -> bool:
+        """Whether a message received on a signing link is accepted; refusals are counted."""
+        from companion.signing import UNSIGNED_HARMLESS
+
+        sec = self.signing[name]
+        verdict = sec.check(bytes(m.get_msgbuf()))
+        kind = m.get_type()
+        core = self.core
+        if verdict == "signed":
+            link = self.links[name]
+            if link.hold_peer and link.rx_addr is not None:
+                link.peer = link.rx_addr
+            return True
+        if verdict == "unsigned" and sec.admits_unsigned(kind):
+            core.counters[f"{name}_unsigned_accepted"] += 1
+            return True
+        if verdict == "unsigned" and kind in UNSIGNED_HARMLESS:
+            core.counters[f"{name}_unsigned_ignored"] += 1
+            return False
+        reason = f"{name}_{verdict}_rejected"
+        core.reject(reason, link=name, message=kind, sysid=m.get_srcSystem())
+        n = core.counters[reason]
+        if n == 1 or math.log10(n).is_integer():
+            what = {"unsigned": "unsigned", "bad_signature": "wrongly signed", "replay": "replayed"}[verdict]
+            core.text("warning", f"Nav: {what} {kind} from sysid {m.get_srcSystem()} rejected")
+        return False
 
     # -- tasks -----------------------------------------------------------------------------
     async def _process(self) -> None:
