@@ -53,6 +53,20 @@ class TestUnitFile:
         assert u["Service.Restart"] == ["on-failure"]
         assert int(u["Unit.StartLimitBurst"][0]) > 0 and int(u["Unit.StartLimitIntervalSec"][0]) > 0
 
+    def test_watchdog_fed_often_enough(self, monkeypatch: pytest.MonkeyPatch) -> None:
+        """Under this unit's WatchdogSec the service feeds the watchdog at least 4 times per period."""
+        from companion.notify import Notifier
+
+        wd_s = float(_unit()["Service.WatchdogSec"][0])
+        monkeypatch.setenv("WATCHDOG_USEC", str(int(wd_s * 1e6)))
+        monkeypatch.delenv("WATCHDOG_PID", raising=False)
+        assert Notifier("").watchdog_period_us * 4 <= wd_s * 1e6
+        assert _unit()["Service.NotifyAccess"] == ["main"]  # the notifications come from the main process
+
+    def test_one_blas_thread(self) -> None:
+        """OPENBLAS_NUM_THREADS=1 in the environment (also set by `companion run`; lower CPU measured)."""
+        assert "OPENBLAS_NUM_THREADS=1" in _unit()["Service.Environment"]
+
     def test_hardening(self) -> None:
         """Unprivileged user with serial access, read-only system, one writable folder, no capabilities."""
         u = _unit()
