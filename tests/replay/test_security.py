@@ -1,0 +1,375 @@
+"""Security of the running service (issue 9, Security), end to end over loopback UDP with pymavlink peers.
+
+One service with a flight recorder and a signed ground-station link; an autopilot peer streaming; and
+four ground stations on their own sockets: one signing with the right key (sysid 255), one with the
+right key but sysid 42 (not in ``security.param_sysids``), one unsigned and one signing with a wrong
+key. Each phase sends its messages and waits for the service's answer (or for nothing to change).
+"""
+
+from __future__ import annotations
+
+import asyncio
+import hashlib
+import io
+import logging
+import math
+import os
+import struct
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import pytest
+import structlog
+from pymavlink import mavutil
+from pymavlink.dialects.v20 import ardupilotmega as mav2
+
+from companion.config import build_config
+from companion.recorder import Recorder
+from companion.service import Service, wait_until
+from companion.signing import signing_timestamp
+from tests.replay.test_service_peer import SPEED, Peer, fly, open_peer, wait_port
+
+pytestmark = [pytest.mark.e2e, pytest.mark.slow]
+
+PASSPHRASE = "correct horse battery staple 9"
+KEY = hashlib.sha256(PASSPHRASE.encode()).digest()  # MAVProxy: `signing setup <passphrase>`
+WRONG_KEY = hashlib.sha256(b"not the passphrase").digest()
+REAL32 = mav2.MAV_PARAM_TYPE_REAL32
+
+
+@dataclass
+class Station(asyncio.DatagramProtocol):
+    """A ground station on a real UDP socket; signs with ``key`` when given (pymavlink MAVLinkSigning)."""
+
+    sysid: int = 255
+    key: bytes | None = None
+    received: list[tuple[float, Any]] = field(default_factory=list)
+
+    def __post_init__(self) -> None:
+        self.mav = mav2.MAVLink(None, srcSystem=self.sysid, srcComponent=190)
+        if self.key is not None:
+            self.mav.signing.secret_key = self.key
+            self.mav.signing.link_id = 0
+            self.mav.signing.timestamp = signing_timestamp(time.time())
+            self.mav.signing.sign_outgoing = True
+        # the receiving side checks the companion's signatures with the right key; unsigned frames are
+        # let through (get_signed() False) so that the test sees them
+        self.rx = mav2.MAVLink(None)
+        self.rx.robust_parsing = True
+        self.rx.signing.secret_key = KEY
+        self.rx.signing.allow_unsigned_callback = lambda _mav, _msg_id: True
+        self.transport: Any = None
+
+    def connection_made(self, transport: Any) -> None:
+        self.transport = transport
+
+    def error_received(self, exc: Exception) -> None:
+        pass
+
+    def datagram_received(self, data: bytes, addr: Any) -> None:
+        for m in self.rx.parse_buffer(data) or []:
+            self.received.append((time.monotonic(), m))
+
+    def send(self, msg: Any) -> bytes:
+        buf: bytes = msg.pack(self.mav)
+        self.mav.seq = (self.mav.seq + 1) % 256
+        self.transport.sendto(buf)
+        return buf
+
+    def of_type(self, kind: str, since: float = 0.0) -> list[Any]:
+        return [m for t, m in self.received if m.get_type() == kind and t >= since]
+
+    def param(self, name: str, since: float) -> list[float]:
+        return [m.param_value for m in self.of_type("PARAM_VALUE", since) if m.param_id == name]
+
+    def texts(self, since: float) -> str:
+        """The STATUSTEXTs since then, joined (long ones arrive in 50-byte chunks)."""
+        return "".join(m.text for m in self.of_type("STATUSTEXT", since))
+
+
+@dataclass
+class Run:
+    svc: Service
+    peer: Peer
+    good: Station
+    other: Station
+    unsigned: Station
+    wrong: Station
+    marks: dict[str, float]
+    values: dict[str, float]
+    log_text: str
+    folder: Path
+    before: set[str]
+    tlog: bytes
+    alive_after_files: bool
+    task_done_early: bool
+
+
+async def _param_answer(st: Station, name: str, since: float) -> bool:
+    return await wait_until(lambda: bool(st.param(name, since)), 3.0)
+
+
+@pytest.fixture(scope="module")
+def run(tmp_path_factory: pytest.TempPathFactory) -> Run:
+    tmp = tmp_path_factory.mktemp("security")
+    key_file = tmp / "gcs.key"
+    key_file.write_text(PASSPHRASE + "\n")
+    key_file.chmod(0o600)
+    folder = tmp / "records"
+    cfg = build_config(None, {
+        "link.autopilot": "udpin:127.0.0.1:0", "link.gcs": "udpin:127.0.0.1:0",
+        "recorder.folder": str(folder), "security.gcs_signing_key_file": str(key_file),
+    })
+    buf = io.StringIO()
+    log = structlog.wrap_logger(
+        structlog.PrintLogger(buf), processors=[structlog.processors.add_log_level, structlog.processors.JSONRenderer()],
+        wrapper_class=structlog.make_filtering_bound_logger(logging.DEBUG), cache_logger_on_first_use=False,
+    )
+    recorder = Recorder(folder, 64 << 20, 0)
+
+    async def main() -> Run:
+        svc = Service(cfg, log, recorder=recorder, reset_counter_start=0)
+        task = asyncio.create_task(svc.run())
+        loop = asyncio.get_running_loop()
+        port = await wait_port(svc)
+        gport = await wait_port(svc, "gcs")
+        peer = await open_peer(port, Peer())
+        stations = [Station(255, KEY), Station(42, KEY), Station(255, None), Station(255, WRONG_KEY)]
+        for st in stations:
+            await loop.create_datagram_endpoint(lambda st=st: st, remote_addr=("127.0.0.1", gport))
+        good, other, unsigned, wrong = stations
+        flying = asyncio.create_task(fly(peer, 60.0, speed=SPEED))
+        await wait_until(lambda: svc.core.ap_sysid is not None and svc.core.filter is not None, 5.0)
+        marks: dict[str, float] = {}
+        values: dict[str, float] = {}
+        hb = (mav2.MAV_TYPE_GCS, mav2.MAV_AUTOPILOT_INVALID, 0, 0, 0)
+
+        # --- the signed GCS is the peer of the UDP link; its PARAM_SET works
+        good.send(good.mav.heartbeat_encode(*hb))
+        marks["good"] = time.monotonic()
+        good.send(good.mav.param_set_encode(1, 197, b"NAV_DOP_THRESH", 6.0, REAL32))
+        await _param_answer(good, "NAV_DOP_THRESH", marks["good"])
+        good.send(good.mav.command_long_encode(1, 1, mav2.MAV_CMD_REQUEST_MESSAGE, 0, 148, 0, 0, 0, 0, 0, 0))
+        good.send(good.mav.param_set_encode(1, 1, b"GOOD_AP_PARAM", 1.0, REAL32))
+        replayable = good.send(good.mav.param_set_encode(1, 197, b"NAV_GPS_TOUT", 2.0, REAL32))
+        good.send(good.mav.param_set_encode(1, 197, b"NAV_GPS_TOUT", 1.5, REAL32))
+        await wait_until(lambda: good.param("NAV_GPS_TOUT", marks["good"])[-1:] == [1.5], 3.0)
+
+        # --- unsigned and wrongly signed: PARAM_SET, COMMAND_LONG to us and to the autopilot, HEARTBEAT
+        marks["attack"] = time.monotonic()
+        for st, value in ((unsigned, 7.0), (wrong, 8.0)):
+            st.send(st.mav.heartbeat_encode(*hb))
+            st.send(st.mav.param_set_encode(1, 197, b"NAV_DOP_THRESH", value, REAL32))
+            st.send(st.mav.param_request_list_encode(1, 197))
+            st.send(st.mav.command_long_encode(1, 197, mav2.MAV_CMD_REQUEST_MESSAGE, 0, 0, 0, 0, 0, 0, 0, 0))
+            st.send(st.mav.command_long_encode(1, 1, mav2.MAV_CMD_COMPONENT_ARM_DISARM, 0, 1, 0, 0, 0, 0, 0, 0))
+            st.send(st.mav.param_set_encode(1, 1, b"EVIL_AP_PARAM", value, REAL32))
+        unsigned.transport.sendto(replayable)  # a recorded good frame sent again
+        c = svc.core.counters
+        await wait_until(lambda: c["gcs_replay_rejected"] >= 1 and c["gcs_bad_signature_rejected"] >= 5
+                         and c["gcs_unsigned_rejected"] >= 5, 3.0)
+        await asyncio.sleep(0.3)  # anything wrongly accepted would have been answered by now
+        values["dop_after_attack"] = float(svc.core.cfg["outage.dop_threshold"])
+        values["gps_tout_after_replay"] = float(svc.core.cfg["outage.gps_timeout_s"])
+
+        # --- the filter's safety: refused with the old value and a STATUSTEXT saying why
+        good.send(good.mav.heartbeat_encode(*hb))
+        for name, bad in (("NAV_GPS_HNSE", -1.0), ("NAV_ACC_NSE", math.nan), ("NAV_GYR_NSE", math.inf),
+                          ("NAV_MIN_PSIG", 0.0), ("NAV_LEVER_X", 11.0), ("NAV_OUT_RATE", 0.0)):
+            marks[name] = time.monotonic()
+            good.send(good.mav.param_set_encode(1, 197, name.encode(), bad, REAL32))
+            await _param_answer(good, name, marks[name])
+
+        # --- a correctly signed station whose sysid is not allowed: refused, told so
+        marks["other"] = time.monotonic()
+        other.send(other.mav.param_set_encode(1, 197, b"NAV_JUMP_S", 9.0, REAL32))
+        await _param_answer(other, "NAV_JUMP_S", marks["other"])
+        other.send(other.mav.command_long_encode(1, 197, mav2.MAV_CMD_REQUEST_MESSAGE, 0, 0, 0, 0, 0, 0, 0, 0))
+        await wait_until(lambda: bool(other.of_type("COMMAND_ACK", marks["other"])), 3.0)
+        values["jump_after_other"] = float(svc.core.cfg["outage.jump_after_s"])
+
+        # --- files: FTP and log download/erase addressed to the companion (nothing exists to serve them)
+        good.send(good.mav.heartbeat_encode(*hb))
+        marks["files"] = time.monotonic()
+        for opcode, path in ((4, b"/etc/passwd"), (6, b"../../evil.txt"), (6, str(tmp / "evil2.txt").encode()),
+                             (10, b"../records"), (14, b"/etc/hostname\x00x"), (8, b"/")):
+            payload = bytearray(251)
+            struct.pack_into("<HBBBBBBI", payload, 0, 1, 0, opcode, len(path), 0, 0, 0, 0)
+            payload[12:12 + len(path)] = path
+            for st in (good, unsigned):
+                st.send(st.mav.file_transfer_protocol_encode(0, 1, 197, list(payload)))
+        for st in (good, unsigned):
+            st.send(st.mav.log_request_list_encode(1, 197, 0, 0xFFFF))
+            st.send(st.mav.log_request_data_encode(1, 197, 1, 0, 0xFFFFFFFF))
+            st.send(st.mav.log_erase_encode(1, 197))
+            st.send(st.mav.log_request_end_encode(1, 197))
+            st.send(st.mav.command_long_encode(1, 197, mav2.MAV_CMD_PREFLIGHT_STORAGE, 0, 2, 2, 0, 0, 0, 0, 0))
+            st.send(st.mav.command_long_encode(1, 197, mav2.MAV_CMD_LOGGING_START, 0, 0, 0, 0, 0, 0, 0, 0))
+        await wait_until(lambda: len(good.of_type("COMMAND_ACK", marks["files"])) >= 2, 3.0)
+        marks["alive"] = time.monotonic()
+        alive = await wait_until(
+            lambda: any(m.get_srcComponent() == 197 for m in good.of_type("HEARTBEAT", marks["alive"])), 3.0)
+
+        task_done_early = task.done()
+        flying.cancel()
+        svc.stop()
+        await asyncio.wait_for(task, 5.0)
+        for st in stations:
+            st.transport.close()
+        peer.close()
+        before = {p.name for p in folder.iterdir()}
+        tlog = b"".join(p.read_bytes() for p in sorted(folder.glob("*.tlog")))
+        return Run(svc, peer, good, other, unsigned, wrong, marks, values, buf.getvalue(), folder, before, tlog,
+                   alive, task_done_early)
+
+    return asyncio.run(main())
+
+
+class TestSigning:
+    """Only correctly signed ground-station traffic is acted on or routed; what the service sends is signed."""
+
+    def test_signed_peer_sets_a_parameter(self, run: Run) -> None:
+        """The right key: PARAM_SET NAV_DOP_THRESH=6 confirmed by PARAM_VALUE and in effect."""
+        assert run.good.param("NAV_DOP_THRESH", run.marks["good"])[:1] == [pytest.approx(6.0)]
+        assert run.values["dop_after_attack"] == pytest.approx(6.0)
+
+    def test_unsigned_and_wrong_key_cannot(self, run: Run) -> None:
+        """Unsigned and wrong-key PARAM_SET do not change the value, and the counters rise."""
+        c = run.svc.core.counters
+        assert run.values["dop_after_attack"] == pytest.approx(6.0)
+        assert c["gcs_unsigned_rejected"] >= 5 and c["gcs_bad_signature_rejected"] >= 5
+        assert c["gcs_unsigned_ignored"] >= 1  # the unsigned HEARTBEAT: counted, not routed
+        assert 7.0 not in run.good.param("NAV_DOP_THRESH", 0) and 8.0 not in run.good.param("NAV_DOP_THRESH", 0)
+        texts = run.good.texts(run.marks["attack"])
+        assert "unsigned PARAM_SET from sysid 255 rejected" in texts
+        assert "wrongly signed HEARTBEAT from sysid 255 rejected" in texts
+
+    def test_replayed_frame_rejected(self, run: Run) -> None:
+        """A recorded, correctly signed PARAM_SET sent again is a replay: the later value stays."""
+        assert run.svc.core.counters["gcs_replay_rejected"] >= 1
+        assert run.values["gps_tout_after_replay"] == pytest.approx(1.5)
+
+    def test_rejected_not_routed_to_autopilot(self, run: Run) -> None:
+        """The autopilot gets the signed GCS's command and PARAM_SET, none of the attackers'."""
+        cmds = [m.command for m in run.peer.commands if m.get_srcSystem() == 255]
+        assert mav2.MAV_CMD_REQUEST_MESSAGE in cmds
+        assert mav2.MAV_CMD_COMPONENT_ARM_DISARM not in cmds
+        ids = {m.param_id for m in run.peer.of_type("PARAM_SET")}
+        assert "GOOD_AP_PARAM" in ids and "EVIL_AP_PARAM" not in ids
+        hb = [m for m in run.peer.of_type("HEARTBEAT") if m.get_srcSystem() == 255]
+        assert hb and all(m._header.incompat_flags & 1 for m in hb)  # only the signed GCS's heartbeats
+
+    def test_attackers_get_nothing(self, run: Run) -> None:
+        """The UDP reply address follows signed datagrams only: no answers, no telemetry to the others."""
+        assert not run.unsigned.received
+        assert not run.wrong.received
+
+    def test_outgoing_signed(self, run: Run) -> None:
+        """Everything reaching the GCS (the companion's own and the autopilot's routed) checks with the key."""
+        msgs = [m for _, m in run.good.received]
+        assert len(msgs) > 200
+        assert all(m.get_signed() for m in msgs), {m.get_type() for m in msgs if not m.get_signed()}
+        assert any(m.get_srcComponent() == 1 for m in msgs) and any(m.get_srcComponent() == 197 for m in msgs)
+        assert run.svc.signing["gcs"].signed_out >= len(msgs)
+
+
+class TestParameterSafety:
+    """Values that would make the filter unsafe are refused with the old value and a STATUSTEXT."""
+
+    @pytest.mark.parametrize(("name", "old", "why"), [
+        ("NAV_GPS_HNSE", 0.0, "expected a number in [0, 100]"), ("NAV_ACC_NSE", 0.0, "not a number"),
+        ("NAV_GYR_NSE", 0.0, "inf"), ("NAV_MIN_PSIG", 0.2, "[0.001, 100]"), ("NAV_LEVER_X", 0.0, "[-10, 10]"),
+        ("NAV_OUT_RATE", 30.0, "[1, 1000]"),
+    ])
+    def test_refused_with_old_value(self, run: Run, name: str, old: float, why: str) -> None:
+        since = run.marks[name]
+        assert run.good.param(name, since)[:1] == [pytest.approx(old)]
+        texts = run.good.texts(since)
+        assert name in texts and why in texts, texts
+
+
+class TestSysidAllowList:
+    """security.param_sysids (default 255 and the vehicle's own id)."""
+
+    def test_param_set_from_other_sysid_refused(self, run: Run) -> None:
+        """Sysid 42, correctly signed: PARAM_VALUE with the old value, STATUSTEXT why, value unchanged."""
+        since = run.marks["other"]
+        assert run.other.param("NAV_JUMP_S", since)[:1] == [pytest.approx(8.0)]
+        assert run.values["jump_after_other"] == pytest.approx(8.0)
+        assert "PARAM_SET from sysid 42 refused (not in security.param_sysids)" in run.other.texts(since)
+        assert run.svc.core.counters["param_set_sysid_refused"] == 1
+
+    def test_command_from_other_sysid_denied(self, run: Run) -> None:
+        """COMMAND_LONG to the companion from sysid 42: COMMAND_ACK DENIED."""
+        acks = run.other.of_type("COMMAND_ACK", run.marks["other"])
+        assert acks and acks[0].result == mav2.MAV_RESULT_DENIED and acks[0].target_system == 42
+
+
+class TestNothingFromMessages:
+    """FTP, log download/erase and storage commands addressed to the companion do nothing."""
+
+    def test_no_files_written_or_read(self, run: Run, tmp_path_factory: pytest.TempPathFactory) -> None:
+        """The record folder holds only the flight record and the reset counter; no file appears elsewhere."""
+        assert run.before and all(n.endswith(".tlog") for n in run.before)
+        base = run.folder.parent
+        assert not (base / "evil2.txt").exists()
+        assert not list(base.rglob("evil*.txt"))
+        assert not (Path.cwd().parent.parent / "evil.txt").exists() and not (Path.cwd() / "evil.txt").exists()
+        since = run.marks["files"]
+        served = [m for m in run.good.received if m[0] >= since
+                  and m[1].get_type() in ("FILE_TRANSFER_PROTOCOL", "LOG_ENTRY", "LOG_DATA")]
+        assert not served
+        acks = run.good.of_type("COMMAND_ACK", since)
+        assert {a.result for a in acks if a.get_srcComponent() == 197} == {mav2.MAV_RESULT_UNSUPPORTED}
+        assert b"root:" not in run.tlog  # /etc/passwd was not read into anything sent
+
+    def test_service_keeps_running(self, run: Run) -> None:
+        """Heartbeats from the companion after all of it, no handler error, no early exit."""
+        assert run.alive_after_files and not run.task_done_early
+        assert run.svc.core.counters["handler_error"] == 0
+
+
+class TestKeyNeverWritten:
+    """The key appears nowhere: not in the log, the flight record, or the printed configuration."""
+
+    def needles(self) -> list[bytes]:
+        return [KEY, KEY.hex().encode(), KEY.hex().upper().encode(), PASSPHRASE.encode()]
+
+    def test_not_in_tlog(self, run: Run) -> None:
+        assert len(run.tlog) > 10_000
+        for n in self.needles():
+            assert n not in run.tlog
+
+    def test_not_in_log(self, run: Run) -> None:
+        assert "gcs_signing" in run.log_text and "input_rejected" in run.log_text
+        text = run.log_text.encode()
+        for n in self.needles():
+            assert n not in text
+        assert repr(KEY) not in run.log_text and str(list(KEY)) not in run.log_text
+
+    def test_not_in_printed_config(self, run: Run, capsys: pytest.CaptureFixture[str]) -> None:
+        import argparse
+
+        from companion import config_cli
+
+        assert config_cli.run(argparse.Namespace(print_default=True, markdown=False, check=None)) == 0
+        out = capsys.readouterr().out
+        assert "gcs_signing_key_file" in out
+        for n in self.needles():
+            assert n.decode("latin-1") not in out
+
+    def test_tlog_holds_no_rejected_frame(self, run: Run, tmp_path: Path) -> None:
+        """The recorder skips refused frames: no attacker PARAM_SET is in the record to be replayed later."""
+        p = tmp_path / "all.tlog"
+        p.write_bytes(run.tlog)
+        conn = mavutil.mavlink_connection(str(p))
+        seen: list[Any] = []
+        while (m := conn.recv_match(type="PARAM_SET")) is not None:
+            seen.append(m)
+        conn.close()
+        assert {m.param_id for m in seen} >= {"NAV_DOP_THRESH", "GOOD_AP_PARAM"}
+        assert "EVIL_AP_PARAM" not in {m.param_id for m in seen}
+        assert all(m.param_value not in (7.0, 8.0) for m in seen if m.param_id == "NAV_DOP_THRESH")
+        assert os.path.getsize(p) == len(run.tlog)
