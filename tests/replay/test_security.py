@@ -124,7 +124,8 @@ def run(tmp_path_factory: pytest.TempPathFactory) -> Run:
     })
     buf = io.StringIO()
     log = structlog.wrap_logger(
-        structlog.PrintLogger(buf), processors=[structlog.processors.add_log_level, structlog.processors.JSONRenderer()],
+        structlog.PrintLogger(buf),
+        processors=[structlog.processors.add_log_level, structlog.processors.JSONRenderer()],
         wrapper_class=structlog.make_filtering_bound_logger(logging.DEBUG), cache_logger_on_first_use=False,
     )
     recorder = Recorder(folder, 64 << 20, 0)
