@@ -9,6 +9,7 @@ key. Each phase sends its messages and waits for the service's answer (or for no
 from __future__ import annotations
 
 import asyncio
+import functools
 import hashlib
 import io
 import logging
@@ -139,7 +140,7 @@ def run(tmp_path_factory: pytest.TempPathFactory) -> Run:
         peer = await open_peer(port, Peer())
         stations = [Station(255, KEY), Station(42, KEY), Station(255, None), Station(255, WRONG_KEY)]
         for st in stations:
-            await loop.create_datagram_endpoint(lambda st=st: st, remote_addr=("127.0.0.1", gport))
+            await loop.create_datagram_endpoint(functools.partial(lambda s: s, st), remote_addr=("127.0.0.1", gport))
         good, other, unsigned, wrong = stations
         flying = asyncio.create_task(fly(peer, 60.0, speed=SPEED))
         await wait_until(lambda: svc.core.ap_sysid is not None and svc.core.filter is not None, 5.0)
