@@ -100,18 +100,14 @@ class TestTimelineAndGnssFaults:
         assert (t >= t0 + 18_000_000).sum() > 200
 
 
-class TestImuGapFindings:
-    """IMU gaps shorter than inputs.max_imu_gap_s (1 s) are predicted over in one step."""
+class TestImuGaps:
+    """IMU gaps longer than inputs.max_imu_gap_s (0.2 s) restart the filter from the next trusted fix."""
 
-    @pytest.mark.xfail(strict=True, reason="finding: a 0.8 s IMU gap is predicted over in one step (max_imu_gap_s "
-                       "= 1 s): NIS ~5e4, GNSS declared lost, H error 5 m; with max_imu_gap_s = 0.2 s it passes")
     def test_gap_0_8_s_bounded(self, flight: ReplayInput, clean: ReplayResult) -> None:
         """A 0.8 s IMU gap: estimates stop and resume with the error within 1 m of the clean run."""
         case = _case("IMU gap 0.8 s")
         _check(evaluate(case, _fly(flight, case), clean))
 
-    @pytest.mark.xfail(strict=True, reason="finding: a 0.3 s IMU gap makes 5 fixes fail the gate (NIS ~29): GNSS "
-                       "declared lost, EKF source switched, reset after 8 s; with max_imu_gap_s = 0.2 s it passes")
     def test_gap_0_3_s_keeps_gnss(self, flight: ReplayInput, clean: ReplayResult) -> None:
         """A 0.3 s IMU gap: estimates continue and the GNSS is not declared lost."""
         case = _case("IMU gap 0.3 s")

@@ -144,9 +144,6 @@ class TestKill:
                  if r.msg.get_type() == "STATUSTEXT" and r.wall_s >= flown.restart_mono]
         assert any("estimator initialised" in t for t in texts), texts
 
-    @pytest.mark.xfail(strict=True, reason="finding: Core.reset_counter starts at 0 on every start, so the "
-                       "restarted service's estimates carry the same reset_counter as the killed one's; the "
-                       "autopilot cannot see the discontinuity (needs a persisted or per-start counter)")
     def test_restart_changes_reset_counter(self, flown: Flown) -> None:
         """The restarted service's first estimates carry a reset_counter different from the last before the kill."""
         before = _estimates(flown.res.received, 0.0, flown.kill_mono)
