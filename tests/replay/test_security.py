@@ -375,3 +375,68 @@ class TestKeyNeverWritten:
         assert "EVIL_AP_PARAM" not in {m.param_id for m in seen}
         assert all(m.param_value not in (7.0, 8.0) for m in seen if m.param_id == "NAV_DOP_THRESH")
         assert os.path.getsize(p) == len(run.tlog)
+
+
+def test_lenient_signing_and_vehicle_only_sysids(tmp_path: Path) -> None:
+    """gcs_require_signing=false: unsigned reads answered, unsigned writes and bad signatures still refused;
+    param_sysids="vehicle": the GCS (255) is refused even signed, the autopilot's own id may set."""
+    key_file = tmp_path / "raw.key"
+    key_file.write_bytes(KEY)
+    key_file.chmod(0o400)
+    cfg = build_config(None, {
+        "link.autopilot": "udpin:127.0.0.1:0", "link.gcs": "udpin:127.0.0.1:0", "recorder.enabled": False,
+        "security.gcs_signing_key_file": str(key_file), "security.signing_key_format": "raw",
+        "security.gcs_require_signing": False, "security.param_sysids": "vehicle",
+    })
+
+    async def main() -> dict[str, Any]:
+        from tests.replay.test_service_peer import NullLog
+
+        svc = Service(cfg, NullLog(), reset_counter_start=0)
+        task = asyncio.create_task(svc.run())
+        loop = asyncio.get_running_loop()
+        port = await wait_port(svc)
+        gport = await wait_port(svc, "gcs")
+        peer = await open_peer(port, Peer())
+        unsigned, wrong, good = Station(255, None), Station(255, WRONG_KEY), Station(255, KEY)
+        for st in (unsigned, wrong, good):
+            await loop.create_datagram_endpoint(functools.partial(lambda s: s, st), remote_addr=("127.0.0.1", gport))
+        flying = asyncio.create_task(fly(peer, 30.0, speed=SPEED))
+        await wait_until(lambda: svc.core.ap_sysid is not None, 5.0)
+        c = svc.core.counters
+        t0 = time.monotonic()
+        unsigned.send(unsigned.mav.param_request_read_encode(1, 197, b"NAV_DOP_THRESH", -1))
+        read_ok = await _param_answer(unsigned, "NAV_DOP_THRESH", t0)
+        unsigned.send(unsigned.mav.param_set_encode(1, 197, b"NAV_DOP_THRESH", 7.0, REAL32))
+        unsigned.send(unsigned.mav.command_long_encode(1, 1, mav2.MAV_CMD_COMPONENT_ARM_DISARM, 0, 1, 0, 0, 0, 0,
+                                                       0, 0))
+        wrong.send(wrong.mav.param_request_read_encode(1, 197, b"NAV_DOP_THRESH", -1))
+        await wait_until(lambda: c["gcs_unsigned_rejected"] >= 2 and c["gcs_bad_signature_rejected"] >= 1, 3.0)
+        t1 = time.monotonic()
+        good.send(good.mav.param_set_encode(1, 197, b"NAV_DOP_THRESH", 6.0, REAL32))
+        await _param_answer(good, "NAV_DOP_THRESH", t1)
+        good.send(good.mav.command_long_encode(1, 197, mav2.MAV_CMD_REQUEST_MESSAGE, 0, 0, 0, 0, 0, 0, 0, 0))
+        await wait_until(lambda: bool(good.of_type("COMMAND_ACK", t1)), 3.0)
+        peer.send(peer.mav.param_set_encode(1, 197, b"NAV_JUMP_S", 9.0, REAL32))  # the vehicle's own id
+        await wait_until(lambda: svc.core.cfg["outage.jump_after_s"] == 9.0, 3.0)
+        res = {"read_ok": read_ok, "counters": dict(c), "dop": svc.core.cfg["outage.dop_threshold"],
+               "jump": svc.core.cfg["outage.jump_after_s"], "good_pv": good.param("NAV_DOP_THRESH", t1),
+               "ack": [a.result for a in good.of_type("COMMAND_ACK", t1)],
+               "arm": [m for m in peer.commands if m.command == mav2.MAV_CMD_COMPONENT_ARM_DISARM],
+               "unsigned_msgs": [m for _, m in unsigned.received]}
+        flying.cancel()
+        svc.stop()
+        await asyncio.wait_for(task, 5.0)
+        for st in (unsigned, wrong, good):
+            st.transport.close()
+        peer.close()
+        return res
+
+    res = asyncio.run(main())
+    assert res["read_ok"] and res["counters"]["gcs_unsigned_accepted"] >= 1
+    assert res["counters"]["gcs_unsigned_rejected"] >= 2 and res["counters"]["gcs_bad_signature_rejected"] >= 1
+    assert not res["arm"]  # the unsigned command was not routed to the autopilot
+    assert res["dop"] == 5.0 and res["good_pv"][:1] == [5.0]  # signed, but 255 is not in "vehicle"
+    assert res["ack"] == [mav2.MAV_RESULT_DENIED]
+    assert res["jump"] == 9.0  # the autopilot's own system id is allowed
+    assert res["counters"]["param_set_sysid_refused"] == 1
