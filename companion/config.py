@@ -273,6 +273,12 @@ SCHEMA: tuple[Key, ...] = (
         "dropped); false = unsigned accepted except commands, parameter and mission writes"),
     Key("security", "gcs_signing_link_id", int, 1, "", "link_id in the signatures the companion sends to the GCS",
         0, 255),
+    Key("security", "autopilot_signing_key_file", str, "", "",
+        "MAVLink 2 signing key file for the autopilot link (same rules and format); empty = no signing"),
+    Key("security", "autopilot_require_signing", bool, True, "",
+        "with an autopilot key: accept only signed traffic on the autopilot link (same rules as the GCS's)"),
+    Key("security", "autopilot_signing_link_id", int, 2, "",
+        "link_id in the signatures the companion sends to the autopilot", 0, 255),
     Key("security", "param_sysids", str, "255,vehicle", "",
         "system ids allowed to set parameters and command the companion: comma-separated ids 1..255, "
         "`vehicle` = the autopilot's own id; empty = nobody"),
@@ -404,13 +410,14 @@ def _cross_check(cfg: Config) -> None:
             except LinkError as exc:
                 raise ConfigError(f"{key} = {cfg[key]!r}: {exc}") from None
     parse_sysids(str(cfg["security.param_sysids"]))
-    if cfg["security.gcs_signing_key_file"]:
-        from companion.signing import KeyFileError, key_from_file
+    for key in ("security.gcs_signing_key_file", "security.autopilot_signing_key_file"):
+        if cfg[key]:
+            from companion.signing import KeyFileError, key_from_file
 
-        try:
-            key_from_file(cfg["security.gcs_signing_key_file"], cfg["security.signing_key_format"])
-        except KeyFileError as exc:
-            raise ConfigError(f"security.gcs_signing_key_file: {exc}") from None
+            try:
+                key_from_file(cfg[key], cfg["security.signing_key_format"])
+            except KeyFileError as exc:
+                raise ConfigError(f"{key}: {exc}") from None
     for key, kinds in (("inputs.imu", ("mti",)), ("inputs.gps", ("novatel", "nmea"))):
         v = str(cfg[key])
         kind, sep, dev = v.partition(":")

@@ -1211,20 +1211,22 @@ class Service:
             if link.spec.kind in ("udpin", "tcpin") and link.spec.host in ("0.0.0.0", "::", ""):
                 self.log.warning("link_listens_on_all_interfaces", link=name, url=link.url,
                                  hint="bind to one address, e.g. udpin:127.0.0.1:PORT (docs/security.md)")
-        path = str(self.cfg["security.gcs_signing_key_file"])
-        if not path or "gcs" not in self.links:
-            return
-        try:
-            key = key_from_file(path, str(self.cfg["security.signing_key_format"]))
-        except KeyFileError as exc:
-            raise ConfigError(f"security.gcs_signing_key_file: {exc}") from None
-        require = bool(self.cfg["security.gcs_require_signing"])
-        self.signing["gcs"] = LinkSigning(key, link_id=int(self.cfg["security.gcs_signing_link_id"]), require=require)
-        del key
-        # with signing required a UDP reply address is taken only from a correctly signed datagram, so an
-        # unsigned sender cannot divert the telemetry to itself
-        self.links["gcs"].hold_peer = require
-        self.log.info("gcs_signing", require=require, link_id=int(self.cfg["security.gcs_signing_link_id"]))
+        for name in ("gcs", "autopilot"):
+            path = str(self.cfg[f"security.{name}_signing_key_file"])
+            if not path or name not in self.links:
+                continue
+            try:
+                key = key_from_file(path, str(self.cfg["security.signing_key_format"]))
+            except KeyFileError as exc:
+                raise ConfigError(f"security.{name}_signing_key_file: {exc}") from None
+            require = bool(self.cfg[f"security.{name}_require_signing"])
+            link_id = int(self.cfg[f"security.{name}_signing_link_id"])
+            self.signing[name] = LinkSigning(key, link_id=link_id, require=require)
+            del key
+            # with signing required a UDP reply address is taken only from a correctly signed datagram, so
+            # an unsigned sender cannot divert the traffic to itself
+            self.links[name].hold_peer = require
+            self.log.info(f"{name}_signing", require=require, link_id=link_id)
 
     def _admit(self, name: str, m: Any) -> bool:
         """Whether a message received on a signing link is accepted; refusals are counted."""

@@ -440,3 +440,58 @@ def test_lenient_signing_and_vehicle_only_sysids(tmp_path: Path) -> None:
     assert res["ack"] == [mav2.MAV_RESULT_DENIED]
     assert res["jump"] == 9.0  # the autopilot's own system id is allowed
     assert res["counters"]["param_set_sysid_refused"] == 1
+
+
+def test_autopilot_link_signing(tmp_path: Path) -> None:
+    """security.autopilot_signing_key_file: a signing autopilot is flown as usual (estimates go out signed);
+    an unsigned sender on the autopilot port cannot set parameters nor receive anything."""
+    key_file = tmp_path / "ap.key"
+    key_file.write_text(PASSPHRASE + "\n")
+    key_file.chmod(0o600)
+    cfg = build_config(None, {
+        "link.autopilot": "udpin:127.0.0.1:0", "recorder.enabled": False,
+        "security.autopilot_signing_key_file": str(key_file),
+    })
+
+    async def main() -> dict[str, Any]:
+        from tests.replay.test_service_peer import NullLog
+
+        svc = Service(cfg, NullLog(), reset_counter_start=0)
+        task = asyncio.create_task(svc.run())
+        loop = asyncio.get_running_loop()
+        port = await wait_port(svc)
+        ap = Peer()
+        ap.mav.signing.secret_key = KEY
+        ap.mav.signing.link_id = 0
+        ap.mav.signing.timestamp = signing_timestamp(time.time())
+        ap.mav.signing.sign_outgoing = True
+        peer = await open_peer(port, ap)
+        spoofer = Station(1, None)  # claims to be the autopilot's system, unsigned
+        await loop.create_datagram_endpoint(lambda: spoofer, remote_addr=("127.0.0.1", port))
+        flying = asyncio.create_task(fly(peer, 30.0, speed=SPEED))
+        await wait_until(lambda: len(peer.of_type("VISION_POSITION_ESTIMATE")) > 20, 8.0)
+        spoofer.send(spoofer.mav.param_set_encode(1, 197, b"NAV_DOP_THRESH", 7.0, REAL32))
+        spoofer.send(spoofer.mav.heartbeat_encode(mav2.MAV_TYPE_QUADROTOR, mav2.MAV_AUTOPILOT_PX4, 0, 0, 4))
+        c = svc.core.counters
+        await wait_until(lambda: c["autopilot_unsigned_rejected"] >= 1 and c["autopilot_unsigned_ignored"] >= 1, 3.0)
+        await asyncio.sleep(0.2)
+        check = mav2.MAVLink(None)
+        check.signing.secret_key = KEY
+        check.robust_parsing = True
+        out = [m for _, m in peer.received]
+        verified = [v for m in out for v in check.parse_buffer(bytes(m.get_msgbuf())) or []]
+        res = {"n_out": len(out), "verified": [v.get_signed() for v in verified],
+               "vpe": len(peer.of_type("VISION_POSITION_ESTIMATE")), "dop": svc.core.cfg["outage.dop_threshold"],
+               "kind": svc.core.ap_kind, "counters": dict(c), "spoofer_rx": len(spoofer.received)}
+        flying.cancel()
+        svc.stop()
+        await asyncio.wait_for(task, 5.0)
+        spoofer.transport.close()
+        peer.close()
+        return res
+
+    res = asyncio.run(main())
+    assert res["vpe"] > 20 and res["n_out"] > 20
+    assert len(res["verified"]) == res["n_out"] and all(res["verified"])
+    assert res["dop"] == 5.0 and res["kind"] == "ardupilot"  # the spoofed PX4 heartbeat was not taken
+    assert res["counters"]["autopilot_unsigned_rejected"] >= 1 and res["spoofer_rx"] == 0
