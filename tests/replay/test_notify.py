@@ -374,3 +374,41 @@ class TestNotifier:
         n = Notifier("")
         assert n.watchdog_period_us == period_us
         assert (n.watchdog_s is not None) is enabled
+
+
+class TestReadyWithoutLink:
+    """A serial device that is not there: READY=1 anyway after READY_AFTER_S, STATUS names the link."""
+
+    def test_ready_after_timeout_when_a_link_cannot_open(self, tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+        """The link keeps retrying; systemd is told the service is up (a restart would not plug the device in)."""
+        import companion.notify as notify
+
+        monkeypatch.setattr(notify, "READY_AFTER_S", 0.6)
+        path = str(tmp_path / "n.sock")
+        listener = NotifyListener(path)
+
+        async def main() -> tuple[float, float, bool]:
+            svc, _log = await start_service([f"link.autopilot={tmp_path / 'ttyMISSING'}:57600"])
+            notifier = Notifier(path)
+            svc.notifier = notifier
+            svc.core.notifier = notifier
+            t0 = time.monotonic()
+            task = asyncio.create_task(svc.run())
+            while not notifier.is_ready and time.monotonic() - t0 < 5.0:
+                await asyncio.sleep(0.02)
+            connected = svc.links["autopilot"].connected
+            svc.stop()
+            await asyncio.wait_for(task, 3.0)
+            notifier.close()
+            return t0, time.monotonic(), connected
+
+        try:
+            t0, _t1, connected = asyncio.run(main())
+            time.sleep(0.05)
+        finally:
+            listener.close()
+        ready = listener.times("READY=1")
+        assert not connected
+        assert len(ready) == 1 and 0.5 <= ready[0] - t0 < 2.0
+        i = [line for _, line in listener.notes].index("READY=1")
+        assert listener.notes[i + 1][1] == "STATUS=link autopilot not open, retrying"
