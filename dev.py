@@ -31,7 +31,7 @@ def _run(*cmd: str | os.PathLike[str]) -> None:
 
 def ensure_venv(extras: str) -> None:
     """Create .venv if missing and (re)install the project when pyproject.toml or the extras change."""
-    if sys.version_info < (3, 11):
+    if sys.version_info < (3, 11):  # noqa: UP036 (dev.py is what tells an older interpreter why not)
         sys.exit(f"Python 3.11 or newer is needed, this is {sys.version.split()[0]}")
     if not (BIN / "python").exists():
         venv.EnvBuilder(with_pip=True, clear=True).create(VENV)
