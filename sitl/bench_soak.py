@@ -205,11 +205,13 @@ def run(args: argparse.Namespace) -> int:
     sampler = _Sampler(proc.pid, *inp.span_us)
     wall0 = time.monotonic()
     try:
-        res = asyncio.run(run_online(inp, "127.0.0.1", port, speed=args.speed, live=sampler, tail_s=5.0))  # type: ignore[arg-type]
+        res = asyncio.run(run_online(inp, "127.0.0.1", port, speed=args.speed, live=sampler, tail_s=5.0,  # type: ignore[arg-type]
+                                     max_lag_s=0.2))
     finally:
         code = stop_service(proc, timeout_s=30.0)
         gc.enable()
     wall = time.monotonic() - wall0
+    wall_paused = float(res.score.extra.get("paused_s", 0.0))
     counters: dict[str, Any] = {}
     for line in (rec / "service.log").read_text(errors="replace").splitlines():
         try:
@@ -263,6 +265,7 @@ def run(args: argparse.Namespace) -> int:
     print(f"| largest output gap (sensor time) | {s.max_gap_s:.3f} s | |")
     print(f"| reset_counter changes | {s.reset_counter_changes} | |")
     print(f"| service exit code | {code} | 0 |")
+    print(f"| replay paused (this process starved) | {wall_paused:.1f} s wall | |")
     keys = ("dropped", "imu_gap", "handler_error", "filter_fault", "bad_data", "estimates", "rx_messages")
     print(f"| service counters at exit | {', '.join(f'{k}={counters.get(k, 0)}' for k in keys)} | dropped=0 |")
     print("\nGNSS-normal periods (20 s settle after each outage):\n")

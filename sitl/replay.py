@@ -414,8 +414,14 @@ async def run_online(
     live: LiveStatus | None = None,
     progress: bool = True,
     faults: Any = None,
+    max_lag_s: float | None = None,
 ) -> ReplayResult:
-    """Play ``inp`` to a service at host:port; ``faults`` is a :class:`sitl.faults.FaultPlan` (or None)."""
+    """Play ``inp`` to a service at host:port; ``faults`` is a :class:`sitl.faults.FaultPlan` (or None).
+
+    ``max_lag_s``: when this process falls behind the replay clock by more than that (wall seconds; a
+    starved process on a loaded machine), sensor time pauses instead of the backlog going out in one
+    burst that the service's socket buffer would drop (long benchmarks). None: never pause.
+    """
     loop = asyncio.get_running_loop()
     proto = ScriptedAutopilot(inp, on_rx=live.on_rx if live else None)
     transport, _ = await loop.create_datagram_endpoint(lambda: proto, remote_addr=(host, port))
@@ -433,11 +439,17 @@ async def run_online(
                 await asyncio.wait_for(proto.service_seen.wait(), 0.25)
         wall0 = time.monotonic() + 0.05
         last_prog = time.monotonic()
+        paused_s = 0.0
         while not player.done:
             due_us = player.t_start + int((time.monotonic() - wall0) * speed * 1e6)
             if player.next_us > due_us:
                 await asyncio.sleep(min(0.02, (player.next_us - due_us) / 1e6 / speed))
                 continue
+            if max_lag_s is not None and due_us - player.next_us > max_lag_s * speed * 1e6:
+                lag_s = (due_us - player.next_us) / speed / 1e6
+                wall0 += lag_s  # pause sensor time: no catch-up burst
+                paused_s += lag_s
+                due_us = player.next_us
             player.play_until(due_us, time.monotonic)
             if progress and live is None and time.monotonic() - last_prog > 5.0:
                 last_prog = time.monotonic()
@@ -448,7 +460,8 @@ async def run_online(
         transport.close()
     if live:
         live.done()
-    return finish(proto, player, faults, speed=speed, mode="online")
+    extra: dict[str, Any] = {} if max_lag_s is None else {"paused_s": paused_s}
+    return finish(proto, player, faults, speed=speed, mode="online", **extra)
 
 
 def spawn_service(port: int, record_dir: Path, extra: list[str] | None = None) -> subprocess.Popen[bytes]:
