@@ -1317,7 +1317,13 @@ class Service:
                 self.log.exception("direct_sample_error", error=str(exc))
 
         for spec in dict.fromkeys(specs):
-            self.sources.append(mod.open_source(spec, on_sample=on_sample, log=self.log))
+            # the MTi is set up for the configured IMU/attitude rates; inputs.gps_rate_hz is the MAVLink
+            # GPS_RAW_INT request, so a NovAtel keeps its own 20 Hz default (override in the spec: ,pos_period_s=)
+            self.sources.append(mod.open_source(
+                spec, on_sample=on_sample, log=self.log,
+                imu_rate_hz=float(self.cfg["inputs.imu_rate_hz"]),
+                attitude_rate_hz=float(self.cfg["inputs.attitude_rate_hz"]),
+            ))
 
     async def run(self) -> int:
         """Run until SIGINT/SIGTERM or :meth:`stop`; returns the exit code (0)."""

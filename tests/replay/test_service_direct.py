@@ -113,7 +113,8 @@ class TestDirectImu:
         emu = MtiEmulator(imu, ahrs)
 
         async def main() -> tuple[Peer, list[tuple[int, int]], dict[str, int]]:
-            svc, _log = await start_service([f"inputs.imu=mti:{emu.path}:115200"])
+            svc, _log = await start_service([f"inputs.imu=mti:{emu.path}:115200", "inputs.imu_rate_hz=50",
+                                             "inputs.attitude_rate_hz=25"])
             task = asyncio.create_task(svc.run())
             port = await wait_port(svc)
             peer = await open_peer(port, Peer(flight=fl))
@@ -144,3 +145,6 @@ class TestDirectImu:
         err = [math.hypot(m.x - fl.pos(m.usec)[0], m.y - fl.pos(m.usec)[1]) for m in last]
         assert max(err) < 1.5, err
         assert counters.get("handler_error", 0) == 0
+        # the MTi was configured for the service's configured rates (acceleration 0x4020, quaternion 0x2010)
+        rates = dict(emu.items)
+        assert rates[0x4020] == 50 and rates[0x2010] == 25, emu.items
