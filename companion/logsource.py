@@ -30,6 +30,7 @@ import contextlib
 import csv
 import io
 import math
+import os
 import re
 import warnings
 from collections.abc import Iterable, Iterator
@@ -78,6 +79,21 @@ G0_MPS2 = 9.80665  # MAVLink SCALED_IMU milli-g
 _UNIX_US_THRESHOLD = 10**15  # a time field above this (31.7 years) is Unix time, not boot time
 
 _MAV_AUTOPILOT = {3: "ardupilot", 12: "px4"}
+
+
+def flightlog_dir() -> Path:
+    """The shared folder of real flight logs (``../shared/data/flightlogs`` beside the checkout).
+
+    Looked for, in order: ``$COMPANION_FLIGHTLOGS``; ``shared/data/flightlogs`` in the checkout's parent
+    folder; ``/work/shared/data/flightlogs`` (the workplace's copy, for a clone made elsewhere). The first
+    that exists is returned; if none does, the second (so messages name the expected place).
+    """
+    here = Path(__file__).resolve().parents[2] / "shared" / "data" / "flightlogs"
+    env = os.environ.get("COMPANION_FLIGHTLOGS")
+    for cand in ([Path(env)] if env else []) + [here, Path("/work/shared/data/flightlogs")]:
+        if cand.is_dir():
+            return cand
+    return here
 
 
 class LogError(ValueError):

@@ -31,15 +31,11 @@ from pathlib import Path
 import numpy as np
 import numpy.typing as npt
 
+from companion.logsource import flightlog_dir
+
 FloatArray = npt.NDArray[np.float64]
 
-DEFAULT_LOG = (
-    Path(__file__).resolve().parents[2]
-    / "shared"
-    / "data"
-    / "flightlogs"
-    / "ardupilot-copter-quad-ac33dev-2015-log171.bin"
-)
+DEFAULT_LOG = flightlog_dir() / "ardupilot-copter-quad-ac33dev-2015-log171.bin"
 
 
 def integrate(acc: FloatArray, dt_s: float) -> tuple[FloatArray, FloatArray]:

@@ -28,9 +28,10 @@ from typing import Any
 
 import numpy as np
 
+from companion.logsource import flightlog_dir
 from estimator.types import FloatArray
 
-DATA = Path(__file__).resolve().parents[2] / "shared" / "data" / "flightlogs"
+DATA = flightlog_dir()
 
 # (start_s, duration_s) per log stem, on the log's own clock; from SOURCES.md's suggested windows.
 PLACEMENTS: dict[str, list[tuple[float, float]]] = {

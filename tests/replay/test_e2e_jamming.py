@@ -109,4 +109,7 @@ def test_online_and_offline_give_the_same_estimates(replay: ReplayResult) -> Non
     assert len(replay.received) > 0 and len(on_t) == len(off_t)
     assert np.array_equal(on_t, off_t)
     np.testing.assert_allclose(replay.estimates.pos_ned_m, off.estimates.pos_ned_m, rtol=0, atol=1e-4)
-    assert np.array_equal(replay.estimates.reset_counter, off.estimates.reset_counter)
+    # each start of the service begins reset_counter one above the last (persisted with the flight record,
+    # which the offline core has not): the same changes at the same estimates, from different bases
+    on_rc, off_rc = replay.estimates.reset_counter, off.estimates.reset_counter
+    assert np.array_equal((on_rc - on_rc[0]) % 256, (off_rc - off_rc[0]) % 256)

@@ -11,10 +11,10 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from companion.logsource import LogError, read_log, write_imu_csv
+from companion.logsource import LogError, flightlog_dir, read_log, write_imu_csv
 from estimator.types import FixType, GnssGeodetic
 
-DATA = Path(__file__).resolve().parents[3] / "shared" / "data" / "flightlogs"
+DATA = flightlog_dir()
 LOG171 = "ardupilot-copter-quad-ac33dev-2015-log171"
 AQUAQUAD = "px4-quad-aquaquad-2016-09-17"
 

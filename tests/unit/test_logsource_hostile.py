@@ -9,9 +9,9 @@ import numpy as np
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from companion.logsource import LogData, LogError, read_log
+from companion.logsource import LogData, LogError, flightlog_dir, read_log
 
-DATA = Path(__file__).resolve().parents[3] / "shared" / "data" / "flightlogs"
+DATA = flightlog_dir()
 TLOG = DATA / "tlog" / "inertialnav-quad-f450-2015-gpsglitch.tlog"
 BIN = DATA / "ardupilot-copter-quad-ac33dev-2015-log171.bin"
 
