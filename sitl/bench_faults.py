@@ -13,7 +13,9 @@ expected behaviour; the checks applied to every run are:
 - bounded: the whole-flight horizontal RMS error stays within the case's bound of the clean run's,
   and after the fault (from its end plus a settle time) within its bound of the clean run's there;
 - the case's own expectations: estimates stopping across IMU silence, a reset_counter increment,
-  STATUSTEXTs.
+  STATUSTEXTs. ("IMU stream stopped" is sent after ``inputs.imu_timeout_s`` of *host* time without
+  IMU, so at a speed-up it appears only for silences longer than the timeout times the speed-up; the
+  cases do not require it.)
 
 Printed: a Markdown table of fault, expected, observed, error vs clean run, verdict.
 """
@@ -117,10 +119,10 @@ CASES: list[Case] = [
          0.5, min_resets=1, stops=True, texts=("re-initialised",), link=True),
     Case("IMU gap 0.3 s", (f"imugap:{F}:0.3",), "estimates continue across the gap; bounded error; GNSS not "
          "declared lost", 1.0, after_extra_m=1.0, no_texts=("GNSS outage",)),
-    Case("IMU gap 0.8 s", (f"imugap:{F}:0.8",), "estimates stop (> 0.5 s) and resume; bounded error", 1.0,
-         after_extra_m=1.0, stops=True, texts=("IMU stream stopped",)),
+    Case("IMU gap 0.8 s", (f"imugap:{F}:0.8",), "no estimate in the gap; restart from the next fix (reset_counter); "
+         "bounded error", 1.0, after_extra_m=1.0, min_resets=1, stops=True),
     Case("IMU gap 3 s", (f"imugap:{F}:3",), "estimates stop; filter re-initialised with reset_counter", 0.3,
-         min_resets=1, stops=True, texts=("IMU stream stopped", "re-initialised")),
+         min_resets=1, stops=True, texts=("re-initialised",)),
     Case("time jump +5 s", (f"timejump:{F}:5",), "re-initialised with reset_counter; back to clean", 0.3,
          min_resets=1),
     Case("time jump -2 s", (f"timejump:{F}:-2",), "autopilot restart detected; fresh filter, reset_counter", 0.3,

@@ -36,9 +36,15 @@ def clean(flight: ReplayInput) -> ReplayResult:
     return run_offline(flight)
 
 
+_FLOWN: dict[tuple[str, ...], ReplayResult] = {}
+
+
 def _fly(flight: ReplayInput, case: Case) -> ReplayResult:
-    plan = FaultPlan.parse(list(case.specs), seed=SEED)
-    return run_offline(plan.apply_input(flight), faults=plan)
+    """The flight with the case's faults through the core (each case flown once per session)."""
+    if case.specs not in _FLOWN:
+        plan = FaultPlan.parse(list(case.specs), seed=SEED)
+        _FLOWN[case.specs] = run_offline(plan.apply_input(flight), faults=plan)
+    return _FLOWN[case.specs]
 
 
 def _case(name: str) -> Case:
@@ -88,10 +94,7 @@ class TestTimelineAndGnssFaults:
 
     def test_reboot_restores_time_base(self, flight: ReplayInput) -> None:
         """After a reboot the estimates carry the autopilot's new (restarted) boot time."""
-        from sitl.offline import run_offline as fly_offline
-
-        plan = FaultPlan.parse(["reboot:15:3"], seed=SEED)
-        res = fly_offline(plan.apply_input(flight), faults=plan)
+        res = _fly(flight, _case("autopilot reboot"))
         # mapped back onto the flight's time they all fit, and the later ones start after the silence
         t = res.estimates.t_us
         assert (t >= 0).all()
