@@ -15,6 +15,8 @@ COMMANDS = [
     ("bench service", "sitl.bench_service", "service latency and throughput"),
     ("bench parsers", "sitl.bench_parsers", "device parser throughput"),
     ("bench allan", "sitl.bench_allan", "Allan deviation speed, side by side with allantools"),
+    ("bench faults", "sitl.bench_faults", "every injected fault end to end: expected, observed, error vs clean run"),
+    ("bench soak", "sitl.bench_soak", "long simulated flight: memory, covariance, error after outages, record"),
     ("analyze sensitivity", "sitl.analyze_sensitivity", "Monte Carlo sensitivity of eqs. (3)-(4), Fig. 3"),
     ("analyze divergence", "sitl.analyze_divergence", "Fig. 5/6: static integration vs random processes"),
     ("fuzz", "sitl.fuzz", "coverage-guided fuzzing of every parser"),
