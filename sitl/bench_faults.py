@@ -264,7 +264,7 @@ def fly(inp: ReplayInput, case: Case | None, *, offline: bool, speed: float, see
     port = free_udp_port()
     rec = work / f"rec-{time.monotonic_ns()}"
     rec.mkdir(parents=True)
-    proc = spawn_service(port, rec)
+    proc = spawn_service(port, rec, inp=finp)
     try:
         res = asyncio.run(run_online(finp, "127.0.0.1", port, speed=speed, progress=False, faults=plan,
                                      tail_s=0.5))

@@ -201,7 +201,7 @@ def run(args: argparse.Namespace) -> int:
     gc.collect()
     gc.freeze()
     gc.disable()
-    proc = spawn_service(port, rec)
+    proc = spawn_service(port, rec, inp=inp)
     sampler = _Sampler(proc.pid, *inp.span_us)
     wall0 = time.monotonic()
     try:

@@ -52,7 +52,7 @@ def run_offline(inp: ReplayInput, *, cfg: Config | None = None, log: Any = None,
     """``faults``: a :class:`sitl.faults.FaultPlan` without link faults (those need the UDP link)."""
     if faults and faults.needs_transport:
         raise ValueError("link faults need the UDP link (run online)")
-    cfg = cfg or offline_config()
+    cfg = cfg or offline_config(inp.service_settings())
     to_service, to_autopilot = _Pipe(), _Pipe()
     proto = ScriptedAutopilot(inp)
     proto.transport = to_service

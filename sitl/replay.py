@@ -464,7 +464,11 @@ async def run_online(
     return finish(proto, player, faults, speed=speed, mode="online", **extra)
 
 
-def spawn_service(port: int, record_dir: Path, extra: list[str] | None = None) -> subprocess.Popen[bytes]:
+def spawn_service(
+    port: int, record_dir: Path, extra: list[str] | None = None, *, inp: ReplayInput | None = None
+) -> subprocess.Popen[bytes]:
+    """``companion run`` on ``udpin:127.0.0.1:port``; with ``inp``, configured for that vehicle (lever arm)."""
+    extra = [*(inp.service_args() if inp is not None else []), *(extra or [])]
     exe = Path(sys.executable).with_name("companion")
     cmd = [str(exe) if exe.exists() else sys.executable, *([] if exe.exists() else ["-m", "companion.cli"])]
     cmd += ["run", "--autopilot", f"udpin:127.0.0.1:{port}", "--record-dir", str(record_dir), *(extra or [])]
@@ -559,7 +563,7 @@ def run(args: argparse.Namespace) -> int:
             host, port = "127.0.0.1", free_udp_port()
             rec_dir = Path(tempfile.mkdtemp(prefix="companion-rec-")) if not args.out else args.out / "record"
             rec_dir.mkdir(parents=True, exist_ok=True)
-            proc = spawn_service(port, rec_dir, args.service_arg)
+            proc = spawn_service(port, rec_dir, args.service_arg, inp=inp)
         try:
             res = asyncio.run(run_online(inp, host, port, speed=args.speed, live=live, faults=plan))
         except TimeoutError as exc:

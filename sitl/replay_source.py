@@ -55,6 +55,18 @@ class ReplayInput:
     outages: list[tuple[int, int]]
     gnss_input_ned_m: FloatArray = field(default_factory=lambda: np.zeros((0, 4)))  # t_us, n, e, d of GNSS sent
     gnss_truth: list[GnssGeodetic] = field(default_factory=list)  # a real log's GNSS before the cut
+    lever_arm_body_m: tuple[float, float, float] | None = None  # GNSS antenna in body FRD, when known
+
+    def service_settings(self) -> dict[str, float]:
+        """What an integrator would configure for this vehicle: the antenna lever arm, when known."""
+        if self.lever_arm_body_m is None:
+            return {}
+        x, y, z = self.lever_arm_body_m
+        return {"frames.lever_arm_x_m": x, "frames.lever_arm_y_m": y, "frames.lever_arm_z_m": z}
+
+    def service_args(self) -> list[str]:
+        """:meth:`service_settings` as ``companion run --set`` arguments."""
+        return [a for k, v in self.service_settings().items() for a in ("--set", f"{k}={v!r}")]
 
     @property
     def convention(self) -> Convention:
@@ -112,6 +124,7 @@ def from_scenario(name_or_path: str, *, seed: int = 1, autopilot: Autopilot = "a
         reference=ref,
         outages=[(int(a), int(b)) for a, b in flight.outages],
         gnss_input_ned_m=_gnss_as_ned(origin, list(flight.gnss), conv),
+        lever_arm_body_m=tuple(float(v) for v in flight.lever_arm_body_m),  # type: ignore[arg-type]
     )
 
 

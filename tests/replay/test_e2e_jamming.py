@@ -20,11 +20,12 @@ pytestmark = [pytest.mark.e2e, pytest.mark.slow]
 
 SCENARIO = "hover-jam15"
 SPEED = 4.0
-# Set from the measured figure with margin (docs/replay.md): on hover-jam15 seed 2 the service measured
-# 0.54 m RMS and 1.21 m at the end of the 15 s outage, 0.10 m horizontal in normal periods (2026-12-13).
+# Set from the measured figure with margin (docs/replay.md): on hover-jam15 seed 2, with the vehicle's lever
+# arm configured, the service measured 0.59 m RMS and 1.30 m at the end of the 15 s outage, 0.02 m
+# horizontal and 0.03 m vertical in normal periods (2026-12-13).
 MAX_OUTAGE_H_RMS_M = 1.5
 MAX_OUTAGE_H_END_M = 3.0
-MAX_NORMAL_H_RMS_M = 0.5
+MAX_NORMAL_H_RMS_M = 0.25
 
 
 @pytest.fixture(scope="module")
@@ -33,7 +34,7 @@ def replay(tmp_path_factory: pytest.TempPathFactory) -> ReplayResult:
     rec_dir: Path = tmp_path_factory.mktemp("record")
     inp = from_scenario(SCENARIO, seed=2)
     port = free_udp_port()
-    proc = spawn_service(port, rec_dir)
+    proc = spawn_service(port, rec_dir, inp=inp)
     try:
         res = asyncio.run(run_online(inp, "127.0.0.1", port, speed=SPEED, progress=False))
     finally:

@@ -81,7 +81,7 @@ def flown(tmp_path_factory: pytest.TempPathFactory) -> Flown:
     kill_after_s = float(np.random.default_rng(SEED).uniform(3.0, 4.5))  # wall time into the flight
     times: dict[str, float] = {}
     tlogs_a: list[Path] = []
-    procs: dict[str, Any] = {"a": spawn_service(port, rec)}
+    procs: dict[str, Any] = {"a": spawn_service(port, rec, inp=inp)}
 
     async def main() -> ReplayResult:
         task = asyncio.create_task(run_online(inp, "127.0.0.1", port, speed=SPEED, progress=False, tail_s=1.0))
@@ -97,7 +97,7 @@ def flown(tmp_path_factory: pytest.TempPathFactory) -> Flown:
         tlogs_a.extend(sorted(rec.glob("*.tlog")))
         (rec / "service.log").rename(rec / "service-a.log")
         times["restart"] = time.monotonic()
-        procs["b"] = spawn_service(port, rec)
+        procs["b"] = spawn_service(port, rec, inp=inp)
         return await task
 
     try:
