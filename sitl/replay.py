@@ -304,11 +304,10 @@ class LiveStatus:
             ref = self.inp.reference.pos_at(np.array([m.usec]))[0]
             err = math.hypot(m.x - ref[0], m.y - ref[1]) if np.all(np.isfinite(ref)) else math.nan
             sigma = math.sqrt(m.covariance[0] + m.covariance[6]) if math.isfinite(m.covariance[0]) else math.nan
-            t0 = self.inp.span_us[0]
             in_out = next(((a, b) for a, b in self.inp.outages if a <= m.usec < b), None)
             jam = f"jammed {(m.usec - in_out[0]) / 1e6:5.1f} s" if in_out else "GNSS ok       "
             self._print(
-                f"t={(m.usec - t0) / 1e6:6.1f} s  mode={self.mode:<9} {jam}  sigma_h={sigma:5.2f} m  "
+                f"t={m.usec / 1e6:6.1f} s  mode={self.mode:<9} {jam}  sigma_h={sigma:5.2f} m  "
                 f"error_h={err:6.2f} m  reset={m.reset_counter}",
                 newline=not self.tty,
             )
