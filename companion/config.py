@@ -205,7 +205,10 @@ SCHEMA: tuple[Key, ...] = (
         "GPS_RAW_INT velocity: horizontal (vel/cog fused; vertical = the filter's own prediction, i.e. no "
         "information) or none (position only)", choices=("horizontal", "none")),
     # --- outage detection --------------------------------------------------------------------
-    Key("outage", "dop_threshold", float, 5.0, "", "norm(HDOP, VDOP) at or above which GNSS is out (eq. 25)",
+    # 16 and 0.9999999: measured on the real logs and the simulator (docs/accuracy.md); at DOP 5 the
+    # service stopped fusing still-honest fixes seconds before a loss, and the tighter gate refused good
+    # fixes after manoeuvres with Pixhawk-class IMUs
+    Key("outage", "dop_threshold", float, 16.0, "", "norm(HDOP, VDOP) at or above which GNSS is out (eq. 25)",
         0.5, 100, param="NAV_DOP_THRESH"),
     Key("outage", "min_fix_type", int, 3, "", "lowest acceptable GPS_FIX_TYPE (3 = 3D)", 2, 6),
     Key("outage", "min_satellites", int, 4, "", "fewest satellites accepted (unknown count is accepted)",
@@ -218,7 +221,7 @@ SCHEMA: tuple[Key, ...] = (
         0.05, 100, param="NAV_MAX_VELACC"),
     Key("outage", "gps_timeout_s", float, 1.0, "s", "no new fix for this long (sensor time) = outage",
         0.1, 60, param="NAV_GPS_TOUT"),
-    Key("outage", "gate_probability", float, 0.9999, "",
+    Key("outage", "gate_probability", float, 0.9999999, "",
         "chi-square gate on the GNSS innovations (probability of a consistent fix passing)", 0.5, 0.9999999),
     Key("outage", "init_grace_s", float, 3.0, "s",
         "after a fresh start of the filter, GNSS is fused without the gate for this long (convergence)",

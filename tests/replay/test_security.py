@@ -436,7 +436,8 @@ def test_lenient_signing_and_vehicle_only_sysids(tmp_path: Path) -> None:
     assert res["read_ok"] and res["counters"]["gcs_unsigned_accepted"] >= 1
     assert res["counters"]["gcs_unsigned_rejected"] >= 2 and res["counters"]["gcs_bad_signature_rejected"] >= 1
     assert not res["arm"]  # the unsigned command was not routed to the autopilot
-    assert res["dop"] == 5.0 and res["good_pv"][:1] == [5.0]  # signed, but 255 is not in "vehicle"
+    default_dop = float(build_config()["outage.dop_threshold"])
+    assert res["dop"] == default_dop and res["good_pv"][:1] == [default_dop]  # signed, but 255 is not in "vehicle"
     assert res["ack"] == [mav2.MAV_RESULT_DENIED]
     assert res["jump"] == 9.0  # the autopilot's own system id is allowed
     assert res["counters"]["param_set_sysid_refused"] == 1
@@ -493,5 +494,6 @@ def test_autopilot_link_signing(tmp_path: Path) -> None:
     res = asyncio.run(main())
     assert res["vpe"] > 20 and res["n_out"] > 20
     assert len(res["verified"]) == res["n_out"] and all(res["verified"])
-    assert res["dop"] == 5.0 and res["kind"] == "ardupilot"  # the spoofed PX4 heartbeat was not taken
+    # unchanged from the default; the spoofed PX4 heartbeat was not taken
+    assert res["dop"] == float(build_config()["outage.dop_threshold"]) and res["kind"] == "ardupilot"
     assert res["counters"]["autopilot_unsigned_rejected"] >= 1 and res["spoofer_rx"] == 0

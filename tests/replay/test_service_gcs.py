@@ -11,12 +11,13 @@ import numpy as np
 import pytest
 from pymavlink.dialects.v20 import ardupilotmega as mav2
 
-from companion.config import SCHEMA
+from companion.config import KEYS, SCHEMA
 from tests.replay.test_service_peer import SPEED, T0_US, Peer, fly, open_peer, start_service, wait_port
 
 pytestmark = [pytest.mark.e2e, pytest.mark.slow]
 
 N_PARAMS = sum(1 for k in SCHEMA if k.param)
+DEFAULT_DOP = float(KEYS["outage.dop_threshold"].default)  # whatever the schema ships
 
 
 @dataclass
@@ -116,14 +117,14 @@ class TestParameters:
         """PARAM_REQUEST_READ by id (index -1) gives the value; by index 0 gives the first parameter."""
         pv = [m for m in run.gcs.of_type("PARAM_VALUE", run.marks["read"]) if m.get_srcComponent() == 197]
         dop = [m for m in pv if m.param_id == "NAV_DOP_THRESH"]
-        assert dop and dop[0].param_value == pytest.approx(5.0)
+        assert dop and dop[0].param_value == pytest.approx(DEFAULT_DOP)
         assert any(m.param_index == 0 for m in pv)
 
     def test_out_of_range_set_refused(self, run: Run) -> None:
         """PARAM_SET out of range: PARAM_VALUE with the old value and a STATUSTEXT saying why."""
         since = run.marks["refuse"]
         pv = [m for m in run.gcs.of_type("PARAM_VALUE", since) if m.param_id == "NAV_DOP_THRESH"]
-        assert pv and pv[0].param_value == pytest.approx(5.0)
+        assert pv and pv[0].param_value == pytest.approx(DEFAULT_DOP)
         texts = [m.text for m in run.gcs.of_type("STATUSTEXT", since)]
         assert any("NAV_DOP_THRESH" in t and "1000" in t for t in texts)
 

@@ -245,7 +245,7 @@ class TestParamCheckHook:
 
         ps = ParamServer(cfg, check=check)
         pv, why = ps.set("NAV_DOP_THRESH", 7.0)
-        assert pv is not None and pv.value == 5.0 and "unsafe for the test" in why
+        assert pv is not None and pv.value == cfg["outage.dop_threshold"] and "unsafe for the test" in why
         pv, why = ps.set("NAV_DOP_THRESH", 6.0)
         assert pv is not None and pv.value == 6.0 and why == ""
         assert asked == [("outage.dop_threshold", 7.0), ("outage.dop_threshold", 6.0)]
