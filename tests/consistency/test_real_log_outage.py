@@ -10,12 +10,11 @@ the benchmark's level. Skipped when the shared flight-log data is not present.
 
 from __future__ import annotations
 
-from pathlib import Path
-
 import pytest
 
-LOG = Path(__file__).resolve().parents[3] / "shared" / "data" / "flightlogs" / (
-    "ardupilot-copter-quad-ac33dev-2015-log171.bin")
+from companion.logsource import flightlog_dir
+
+LOG = flightlog_dir() / "ardupilot-copter-quad-ac33dev-2015-log171.bin"
 
 # the measured recommendation of docs/accuracy.md (keys of companion/config.py)
 RECOMMENDED = {"outage.dop_threshold": 16.0, "outage.gate_probability": 0.9999999}
