@@ -23,6 +23,7 @@ import numpy as np
 from pymavlink.dialects.v20 import ardupilotmega as mav2
 
 from estimator.geodesy import Origin
+from estimator.quaternion import dcm_from_quat, euler_zyx_from_quat, quat_from_euler_zyx
 from estimator.types import AttitudeSample, FixType, FloatArray, GnssGeodetic, ImuSample, NavState
 
 G0_MPS2 = 9.80665
@@ -97,38 +98,19 @@ def decode_imu(msg: Any, t_us: int | None = None, *, instance: int = 0) -> ImuSa
 
 
 def q_from_euler_wxyz(roll_rad: float, pitch_rad: float, yaw_rad: float) -> FloatArray:
-    """q_ned_from_body (w, x, y, z) of aerospace ZYX Euler angles."""
-    cr, sr = math.cos(roll_rad / 2), math.sin(roll_rad / 2)
-    cp, sp = math.cos(pitch_rad / 2), math.sin(pitch_rad / 2)
-    cy, sy = math.cos(yaw_rad / 2), math.sin(yaw_rad / 2)
-    return np.array(
-        [
-            cr * cp * cy + sr * sp * sy,
-            sr * cp * cy - cr * sp * sy,
-            cr * sp * cy + sr * cp * sy,
-            cr * cp * sy - sr * sp * cy,
-        ]
-    )
+    """q_ned_from_body (w, x, y, z) of aerospace ZYX Euler angles (estimator.quaternion does the maths)."""
+    return quat_from_euler_zyx(np.array([roll_rad, pitch_rad, yaw_rad]))
 
 
 def euler_from_q_wxyz(q: FloatArray) -> tuple[float, float, float]:
     """(roll, pitch, yaw) rad, ZYX, of q_ned_from_body (w, x, y, z)."""
-    w, x, y, z = (float(v) for v in q)
-    roll = math.atan2(2 * (w * x + y * z), 1 - 2 * (x * x + y * y))
-    pitch = math.asin(max(-1.0, min(1.0, 2 * (w * y - z * x))))
-    yaw = math.atan2(2 * (w * z + x * y), 1 - 2 * (y * y + z * z))
+    roll, pitch, yaw = (float(v) for v in euler_zyx_from_quat(q))
     return roll, pitch, yaw
 
 
 def rot_ned_from_body(q: FloatArray) -> FloatArray:
-    w, x, y, z = (float(v) for v in q)
-    return np.array(
-        [
-            [1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)],
-            [2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)],
-            [2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)],
-        ]
-    )
+    """C_b^n of Lau et al. eq. (14) for q_ned_from_body (w, x, y, z)."""
+    return dcm_from_quat(q)
 
 
 def decode_attitude(msg: Any) -> AttitudeSample:
