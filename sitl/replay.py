@@ -378,9 +378,14 @@ class Player:
             proto.send_origin()
             self._next_origin_us = proto.now_us + 5_000_000
 
-    def progress(self) -> str:
-        return (f"replay {self.proto.inp.name}: {100.0 * self.i / len(self.timeline):5.1f}% "
-                f"({(self.proto.now_us - self.t_start) / 1e6:.0f} s sensor time)")
+    def progress(self, bar: bool = False) -> str:
+        """A progress line, or with ``bar`` a bar for a terminal (redrawn in place)."""
+        frac = self.i / len(self.timeline)
+        text = f"{100.0 * frac:5.1f}% ({(self.proto.now_us - self.t_start) / 1e6:.0f} s sensor time)"
+        if bar:
+            n = int(round(30 * frac))
+            return f"\rreplay {self.proto.inp.name} [{'#' * n}{'.' * (30 - n)}] {text}"
+        return f"replay {self.proto.inp.name}: {text}"
 
 
 def finish(proto: ScriptedAutopilot, player: Player, faults: Any = None, **extra: Any) -> ReplayResult:
@@ -450,9 +455,12 @@ async def run_online(
                 paused_s += lag_s
                 due_us = player.next_us
             player.play_until(due_us, time.monotonic)
-            if progress and live is None and time.monotonic() - last_prog > 5.0:
+            tty = sys.stderr.isatty()
+            if progress and live is None and time.monotonic() - last_prog > (0.5 if tty else 5.0):
                 last_prog = time.monotonic()
-                print(player.progress(), file=sys.stderr, flush=True)
+                print(player.progress(bar=tty), file=sys.stderr, end="" if tty else "\n", flush=True)
+        if progress and live is None and sys.stderr.isatty():
+            print(player.progress(bar=True), file=sys.stderr, flush=True)
         await asyncio.sleep(tail_s)
     finally:
         proto.transport.close()
