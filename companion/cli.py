@@ -17,3 +17,9 @@ COMMANDS = [
 def main(argv: Sequence[str] | None = None) -> int:
     parser = build_parser("companion", "GNSS-outage robust navigation companion for MAVLink vehicles", COMMANDS)
     return dispatch(parser, argv)
+
+
+if __name__ == "__main__":  # `python -m companion.cli` / `python -m sitl.cli`, the fallback of entry_point()
+    import sys
+
+    sys.exit(main())

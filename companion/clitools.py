@@ -15,6 +15,16 @@ import argparse
 import importlib
 import sys
 from collections.abc import Sequence
+from pathlib import Path
+
+
+def entry_point(name: str) -> list[str]:
+    """The command line that runs this project's ``name`` console script (``companion`` or ``sitl``).
+
+    The script beside the running interpreter (the project's ``.venv/bin``), else ``python -m name.cli``.
+    """
+    exe = Path(sys.executable).with_name(name)
+    return [str(exe)] if exe.exists() else [sys.executable, "-m", f"{name}.cli"]
 
 
 def build_parser(prog: str, description: str, commands: Sequence[tuple[str, str, str]]) -> argparse.ArgumentParser:

@@ -12,10 +12,11 @@ the simulator.
 from __future__ import annotations
 
 import argparse
-import shutil
 import subprocess
 import sys
 from pathlib import Path
+
+from companion.clitools import entry_point
 
 DEFAULT_SCENARIO = "cruise-jam15"
 
@@ -27,22 +28,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--out", type=Path, default=Path("out/demo"), help="folder for the score, CSV and figure")
 
 
-def _sitl_command() -> list[str]:
-    exe = Path(sys.executable).with_name("sitl")
-    if exe.exists():
-        return [str(exe)]
-    found = shutil.which("sitl")
-    if found:
-        return [found]
-    return [sys.executable, "-c", "import sys; from sitl.cli import main; sys.exit(main())"]
-
-
 def run(args: argparse.Namespace) -> int:
     if args.speed <= 0:
         print("companion demo: --speed must be positive", file=sys.stderr)
         return 2
     cmd = [
-        *_sitl_command(), "replay", args.scenario, "--spawn", "--live",
+        *entry_point("sitl"), "replay", args.scenario, "--spawn", "--live",
         "--speed", str(args.speed), "--seed", str(args.seed), "--out", str(args.out),
     ]
     print(f"companion demo: flying {args.scenario} through a GNSS jamming episode "

@@ -24,13 +24,15 @@ import asyncio
 import contextlib
 import math
 import os
-import socket
 import subprocess
 import sys
 import tempfile
 import time
 from pathlib import Path
 from typing import Any
+
+from companion.clitools import entry_point
+from sitl.replay import free_udp_port
 
 G = 9.80665
 T0_US = 30_000_000
@@ -104,16 +106,9 @@ class _Autopilot(asyncio.DatagramProtocol):
                                                   0, 300, 300, 100, 0, 0))
 
 
-def _free_port() -> int:
-    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
-
-
 def _spawn(port: int, sets: list[str], log_path: Path) -> subprocess.Popen[bytes]:
-    exe = Path(sys.executable).with_name("companion")
-    cmd = [str(exe)] if exe.exists() else [sys.executable, "-m", "companion.cli"]
-    cmd += ["run", "--autopilot", f"udpin:127.0.0.1:{port}", "--no-record", "--log-format", "json"]
+    cmd = [*entry_point("companion"), "run", "--autopilot", f"udpin:127.0.0.1:{port}", "--no-record",
+           "--log-format", "json"]
     for s in sets:
         cmd += ["--set", s]
     return subprocess.Popen(cmd, stdout=log_path.open("wb"), stderr=subprocess.STDOUT)
@@ -127,7 +122,7 @@ def _cpu_s(pid: int) -> float:
 
 async def _run(rate_hz: float, duration_s: float, speed: float, sets: list[str], cpu_pid_box: list[int],
                tmp: Path) -> dict[str, float]:
-    port = _free_port()
+    port = free_udp_port()
     proc = _spawn(port, sets, tmp / f"service-{rate_hz:g}-{speed:g}.log")
     loop = asyncio.get_running_loop()
     ap = _Autopilot(rate_hz)
@@ -201,7 +196,7 @@ def _service_stop_counters(log_path: Path) -> dict[str, float]:
 
 async def _echo_baseline(seconds: float, rate_hz: float) -> tuple[float, float]:
     """p50/p99 round trip (ms) of a trivial UDP echo process: the machine's own scheduling noise."""
-    port = _free_port()
+    port = free_udp_port()
     code = (
         "import socket\n"
         "s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)\n"

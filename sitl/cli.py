@@ -26,3 +26,9 @@ COMMANDS = [
 def main(argv: Sequence[str] | None = None) -> int:
     parser = build_parser("sitl", "Simulated helicopter, replay harness and benchmarks", COMMANDS)
     return dispatch(parser, argv)
+
+
+if __name__ == "__main__":  # `python -m companion.cli` / `python -m sitl.cli`, the fallback of entry_point()
+    import sys
+
+    sys.exit(main())

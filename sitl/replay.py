@@ -31,6 +31,7 @@ from typing import Any
 
 import numpy as np
 
+from companion.clitools import entry_point
 from sitl.replay_source import ReplayInput, load_source, parse_outage
 from sitl.scoring import Estimates, Score, figure, score, table, write_csv
 
@@ -476,9 +477,8 @@ def spawn_service(
 ) -> subprocess.Popen[bytes]:
     """``companion run`` on ``udpin:127.0.0.1:port``; with ``inp``, configured for that vehicle (lever arm)."""
     extra = [*(inp.service_args() if inp is not None else []), *(extra or [])]
-    exe = Path(sys.executable).with_name("companion")
-    cmd = [str(exe) if exe.exists() else sys.executable, *([] if exe.exists() else ["-m", "companion.cli"])]
-    cmd += ["run", "--autopilot", f"udpin:127.0.0.1:{port}", "--record-dir", str(record_dir), *(extra or [])]
+    cmd = [*entry_point("companion"), "run", "--autopilot", f"udpin:127.0.0.1:{port}",
+           "--record-dir", str(record_dir), *(extra or [])]
     env = dict(os.environ)
     env.setdefault("COMPANION_LOG_FORMAT", "json")
     with (record_dir / "service.log").open("wb") as log:  # the child keeps its own copy of the descriptor

@@ -16,12 +16,12 @@ import json
 import math
 import os
 import subprocess
-import sys
 import time
 from pathlib import Path
 
 import pytest
 
+from companion.clitools import entry_point
 from sitl.emulators import MtiEmulator, NovatelEmulator
 from sitl.replay import Player, ReplayResult, ScriptedAutopilot, finish, free_udp_port, run_online, stop_service
 from sitl.replay_source import ReplayInput, from_scenario
@@ -105,8 +105,7 @@ async def _fly(inp: ReplayInput, port: int, mti: MtiEmulator, nov: NovatelEmulat
 
 
 def _service_cmd(port: int, d: Path, extra: list[str]) -> list[str]:
-    exe = Path(sys.executable).with_name("companion")
-    return [str(exe), "run", "--autopilot", f"udpin:127.0.0.1:{port}", "--record-dir", str(d), *extra]
+    return [*entry_point("companion"), "run", "--autopilot", f"udpin:127.0.0.1:{port}", "--record-dir", str(d), *extra]
 
 
 @pytest.fixture(scope="module")

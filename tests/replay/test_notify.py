@@ -19,7 +19,6 @@ import re
 import signal
 import socket
 import subprocess
-import sys
 import threading
 import time
 from pathlib import Path
@@ -27,22 +26,15 @@ from typing import Any
 
 import pytest
 
+from companion.clitools import entry_point
 from companion.notify import Notifier
+from sitl.replay import free_udp_port
 from tests.replay.test_service_peer import T0_US, Flight, Peer, fly, open_peer, start_service, wait_port
 
 WATCHDOG_USEC = 3_000_000  # WatchdogSec=3: WATCHDOG=1 must come at least every 1.5 s
 SPEED = 4.0
 
 
-def _free_udp_port() -> int:
-    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
-
-
-def _companion() -> list[str]:
-    exe = Path(sys.executable).with_name("companion")
-    return [str(exe)] if exe.exists() else [sys.executable, "-m", "companion.cli"]
 
 
 def _udp_port_taken(port: int) -> bool:
@@ -110,14 +102,14 @@ def _max_gap(times: list[float], start: float, end: float) -> float:
 @pytest.fixture(scope="module")
 def flight(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Any]:
     tmp = tmp_path_factory.mktemp("notify")
-    port = _free_udp_port()
+    port = free_udp_port()
     listener = NotifyListener(str(tmp / "notify.sock"), udp_port=port)
     env = dict(os.environ, NOTIFY_SOCKET=str(tmp / "notify.sock"), WATCHDOG_USEC=str(WATCHDOG_USEC),
                COMPANION_LOG_FORMAT="json")
     env.pop("WATCHDOG_PID", None)
     logf = (tmp / "service.log").open("wb")
     proc = subprocess.Popen(
-        [*_companion(), "run", "--autopilot", f"udpin:127.0.0.1:{port}", "--record-dir", str(tmp / "rec"),
+        [*entry_point("companion"), "run", "--autopilot", f"udpin:127.0.0.1:{port}", "--record-dir", str(tmp / "rec"),
          "--set", "outage.recover_s=2", "--set", "ekf_source.guard_s=1"],
         stdout=logf, stderr=subprocess.STDOUT, env=env,
     )
@@ -220,11 +212,11 @@ class TestNoNotifySocket:
 
     def test_process_without_notify_socket(self, tmp_path: Path) -> None:
         """No NOTIFY_SOCKET: no AF_UNIX datagram socket among the process's descriptors; estimates flow; exit 0."""
-        port = _free_udp_port()
+        port = free_udp_port()
         env = {k: v for k, v in os.environ.items() if k not in ("NOTIFY_SOCKET", "WATCHDOG_USEC", "WATCHDOG_PID")}
         logf = (tmp_path / "service.log").open("wb")
         proc = subprocess.Popen(
-            [*_companion(), "run", "--autopilot", f"udpin:127.0.0.1:{port}", "--no-record"],
+            [*entry_point("companion"), "run", "--autopilot", f"udpin:127.0.0.1:{port}", "--no-record"],
             stdout=logf, stderr=subprocess.STDOUT, env=env,
         )
         try:

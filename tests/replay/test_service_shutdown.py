@@ -7,28 +7,20 @@ import os
 import signal
 import socket
 import subprocess
-import sys
 import time
 from pathlib import Path
 
 import pytest
 from pymavlink import mavutil
 
+from companion.clitools import entry_point
 from companion.recorder import Recorder
+from sitl.replay import free_udp_port
 from tests.replay.test_service_peer import SPEED, Peer, fly, open_peer
 
 pytestmark = [pytest.mark.e2e]
 
 
-def _free_udp_port() -> int:
-    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
-
-
-def _companion() -> list[str]:
-    exe = Path(sys.executable).with_name("companion")
-    return [str(exe)] if exe.exists() else [sys.executable, "-m", "companion.cli"]
 
 
 class TestProcess:
@@ -36,7 +28,7 @@ class TestProcess:
 
     def test_sigterm_clean_exit_and_tlog(self, tmp_path: Path) -> None:
         """SIGTERM: exit 0 within 2 s; the .tlog holds messages in and out; READY/WATCHDOG were notified."""
-        port = _free_udp_port()
+        port = free_udp_port()
         notify_path = str(tmp_path / "notify.sock")
         nsock = socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM)
         nsock.bind(notify_path)
@@ -45,7 +37,7 @@ class TestProcess:
         rec = tmp_path / "rec"
         logf = (tmp_path / "service.log").open("wb")
         proc = subprocess.Popen(
-            [*_companion(), "run", "--autopilot", f"udpin:127.0.0.1:{port}", "--record-dir", str(rec)],
+            [*entry_point("companion"), "run", "--autopilot", f"udpin:127.0.0.1:{port}", "--record-dir", str(rec)],
             stdout=logf, stderr=subprocess.STDOUT, env=env,
         )
         try:

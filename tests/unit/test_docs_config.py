@@ -3,9 +3,9 @@
 from __future__ import annotations
 
 import subprocess
-import sys
 from pathlib import Path
 
+from companion.clitools import entry_point
 from companion.config import SCHEMA, markdown_table
 
 ROOT = Path(__file__).resolve().parents[2]
@@ -41,8 +41,7 @@ class TestConfigurationDoc:
 
     def test_cli_prints_the_same_table(self) -> None:
         """The documented command prints what the test compares against (the regeneration recipe works)."""
-        exe = Path(sys.executable).with_name("companion")
-        cmd = [str(exe)] if exe.exists() else [sys.executable, "-m", "companion.cli"]
-        res = subprocess.run([*cmd, "config", "--markdown"], capture_output=True, text=True, timeout=60, cwd=ROOT)
+        res = subprocess.run([*entry_point("companion"), "config", "--markdown"], capture_output=True, text=True,
+                             timeout=60, cwd=ROOT)
         assert res.returncode == 0, res.stderr
         assert res.stdout == markdown_table()
