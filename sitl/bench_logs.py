@@ -79,12 +79,11 @@ def _horizontal(inp: Any, t_us: np.ndarray, pos: FloatArray, window: tuple[int, 
     sel = (t_us >= window[0]) & (t_us < window[1]) & np.all(np.isfinite(pos), axis=1)
     if not np.any(sel):
         return {"rms": math.nan, "max": math.nan, "final": math.nan}
+    from sitl.bench_accuracy import horizontal_errors
+
     ref = inp.reference.pos_at(t_us[sel])
-    e = np.hypot(*(pos[sel, :2] - ref[:, :2]).T)
-    e = e[np.isfinite(e)]
-    if e.size == 0:
-        return {"rms": math.nan, "max": math.nan, "final": math.nan}
-    return {"rms": float(np.sqrt(np.mean(e**2))), "max": float(e.max()), "final": float(e[-1])}
+    ok = np.all(np.isfinite(ref), axis=1)  # estimates outside the reference's span are not scored
+    return horizontal_errors(pos[sel][ok], ref[ok])
 
 
 def _free_dr(inp: Any, window: tuple[int, int]) -> tuple[np.ndarray, FloatArray]:
