@@ -193,6 +193,13 @@ SCHEMA: tuple[Key, ...] = (
     Key("filter", "attitude_yaw_noise_rad", float, 0.0, "rad",
         "yaw noise (1 sigma) of the autopilot's attitude as a measurement; 0 = preset", 0, 3,
         param="NAV_ATT_YNSE"),
+    Key("filter", "attitude_offset", str, "preset", "",
+        "estimate the slow offset of the attitude input (3 Gauss-Markov states; docs/estimator.md): "
+        "preset (on in default, off in paper/benchmark), on, off", choices=("preset", "on", "off")),
+    Key("filter", "attitude_offset_rp_rad", float, 0.0, "rad",
+        "1-sigma of the attitude input's slow roll/pitch offset; 0 = preset", 0, 0.5, param="NAV_ATT_OFSIG"),
+    Key("filter", "attitude_offset_tau_s", float, 0.0, "s",
+        "correlation time of the attitude input's offset; 0 = preset", 0, 1e6, param="NAV_ATT_OFTAU"),
     Key("filter", "min_pos_sigma_m", float, 0.2, "m",
         "floor on the receiver's reported position accuracy (h_acc/v_acc) used as GNSS noise; an RTK "
         "1 cm is real, but the inertial model is not consistent to 1 cm, and the gate would fail on it",

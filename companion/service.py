@@ -129,12 +129,17 @@ def filter_config_from(cfg: Config, base: FilterConfig | None = None) -> FilterC
         ("filter.gyro_noise_density", "gyro_noise_density"),
         ("filter.attitude_rp_noise_rad", "att_sigma_rp_rad"),
         ("filter.attitude_yaw_noise_rad", "att_sigma_yaw_rad"),
+        ("filter.attitude_offset_rp_rad", "ahrs_offset_sigma_rp_rad"),
+        ("filter.attitude_offset_tau_s", "ahrs_offset_tau_s"),
         ("filter.min_pos_sigma_m", "gnss_min_pos_sigma_m"),
         ("filter.min_vel_sigma_mps", "gnss_min_vel_sigma_mps"),
     ):
         v = float(cfg[key])
         if v > 0.0:
             changes[field_name] = v
+    offset = cfg["filter.attitude_offset"]
+    if offset != "preset":
+        changes["ahrs_offset"] = offset == "on"
     return fc.replace(**changes)
 
 

@@ -1,7 +1,8 @@
 """NavFilter: the GNSS-outage-robust UKF of Lau, Liu & Lin, with the paper's contributions as switches.
 
 ``FilterConfig()`` is the product default (PPS + AWNB + DOP switching, additive-noise UKF, reported
-GNSS accuracies used for R, no fusion while in outage); ``FilterConfig.paper()`` the paper as
+GNSS accuracies used for R, no fusion while in outage, states for the slow offset of the IMU's attitude
+output); ``FilterConfig.paper()`` the paper as
 published (augmented UKF, fixed eq. (25) covariance sets, GNSS fused with the outage set during an
 outage); ``FilterConfig.benchmark()`` van der Merwe's SPKF [12] (random-walk biases only, fixed
 covariances, GNSS fused as reported). See docs/estimator.md for the equation map and the
@@ -102,6 +103,8 @@ class FilterConfig:
     max_gnss_latency_s: float = 1.0  # older (or further in the future) fixes are rejected ("stale")
     lever_arm_body_m: tuple[float, float, float] = (0.0, 0.0, 0.0)  # r_gps^imu of eqs. (21)-(22)
     # --- attitude (y^q) measurement noise, body-frame small angles ---
+    # With ahrs_offset (the product) the slow part of the unit's error is in the offset states; 1 deg
+    # is kept for the rest (a smaller value helped the simulation but not the real logs: docs/estimator.md)
     att_sigma_rp_rad: float = 1.0 * _DEG
     att_sigma_yaw_rad: float = 2.0 * _DEG
     # --- UKF scaling and time handling ---
@@ -114,6 +117,13 @@ class FilterConfig:
     # |w| ~ gap_rate_sigma). Off by default: the service bridges/restarts over IMU gaps itself.
     gap_acc_sigma_mps2: float = 0.0
     gap_rate_sigma_radps: float = 0.0
+    # --- AHRS offset states (product, not in the paper) ---
+    # The IMU's attitude output wanders slowly (temperature, its own levelling): modelled as a first-order
+    # Gauss-Markov offset o (3 states, body frame), so that y^q = q ⊗ exp(o) + white noise of att_sigma_*.
+    ahrs_offset: bool = True
+    ahrs_offset_sigma_rp_rad: float = 0.5 * _DEG  # stationary 1-sigma of the roll/pitch offset
+    ahrs_offset_sigma_yaw_rad: float = 1.0 * _DEG
+    ahrs_offset_tau_s: float = 600.0  # correlation time (docs/estimator.md: measured choice)
 
     @classmethod
     def paper(cls) -> FilterConfig:
@@ -130,6 +140,7 @@ class FilterConfig:
             awnb_rw=0.0,
             gap_acc_sigma_mps2=0.0,
             gap_rate_sigma_radps=0.0,
+            ahrs_offset=False,
         )
 
     @classmethod
@@ -148,6 +159,7 @@ class FilterConfig:
             init_awnb_sigma=1e-3,
             gap_acc_sigma_mps2=0.0,
             gap_rate_sigma_radps=0.0,
+            ahrs_offset=False,
         )
 
     def replace(self, **changes: object) -> FilterConfig:
@@ -192,9 +204,11 @@ class NavFilter:
     """The navigation UKF. One instance per vehicle; not thread-safe; no clock, no I/O."""
 
     def __init__(self, config: FilterConfig | None = None) -> None:
-        n = M.N_STATE
+        self._n = M.N_STATE
         self._q_dt = -1.0
+        self._offset_phi = 1.0
         self.config = config if config is not None else FilterConfig()  # derived tables: the setter
+        n = self._n
         self._x = np.zeros(n)
         self._x[6] = 1.0
         self._P = np.eye(n)
@@ -229,7 +243,10 @@ class NavFilter:
     @config.setter
     def config(self, cfg: FilterConfig) -> None:
         self._validate_config(cfg)
-        n = M.N_STATE
+        n = M.N_STATE_AHRS_OFFSET if cfg.ahrs_offset else M.N_STATE
+        if hasattr(self, "_x") and n != self._n:  # the offset states switched on or off: keep the rest
+            self._resize(n, cfg)
+        self._n = n
         sp = SigmaPoints(n, cfg.ukf_alpha, cfg.ukf_beta, cfg.ukf_kappa)
         # augmented form: only noise terms with non-zero variance enter the sigma points (a zero
         # variance, e.g. the paper's literal a_w of eq. (11), would make the augmented P singular)
@@ -266,7 +283,8 @@ class NavFilter:
             "init_gyro_bias_sigma_radps", "gnss_pos_h_sigma_m", "gnss_pos_v_sigma_m", "gnss_vel_sigma_mps",
             "gnss_outage_pos_sigma_m", "gnss_outage_vel_sigma_mps", "gnss_min_pos_sigma_m",
             "gnss_min_vel_sigma_mps", "att_sigma_rp_rad", "att_sigma_yaw_rad", "max_dt_s",
-            "max_gnss_latency_s", "quat_jitter", "quat_norm_var",
+            "max_gnss_latency_s", "quat_jitter", "quat_norm_var", "ahrs_offset_sigma_rp_rad",
+            "ahrs_offset_sigma_yaw_rad", "ahrs_offset_tau_s",
         ]
         for name in positive:
             v = getattr(cfg, name)
@@ -279,6 +297,22 @@ class NavFilter:
                 raise ValueError(f"FilterConfig.{name} must be finite and >= 0, got {v!r}")
         if not np.isfinite(np.asarray(cfg.lever_arm_body_m, dtype=float)).all():
             raise ValueError("FilterConfig.lever_arm_body_m must be finite")
+
+    def _offset_var(self, cfg: FilterConfig) -> FloatArray:
+        """Stationary variances of the AHRS offset states (roll, pitch, yaw axes of the body)."""
+        return np.array([cfg.ahrs_offset_sigma_rp_rad**2] * 2 + [cfg.ahrs_offset_sigma_yaw_rad**2])
+
+    def _resize(self, n: int, cfg: FilterConfig) -> None:
+        """Add (at their stationary prior, uncorrelated) or drop the AHRS offset states."""
+        m = min(n, self._n)
+        x, P = np.zeros(n), np.zeros((n, n))
+        x[:m], P[:m, :m] = self._x[:m], self._P[:m, :m]
+        if n > m:
+            P[M.AHRS_O, M.AHRS_O] = np.diag(self._offset_var(cfg))
+        self._x, self._P = x, P
+        self._Q_base = np.zeros((n, n))
+        self._Q_base_att = np.zeros((n, n))
+        self._zeros_nn = np.zeros((n, n))
 
     @property
     def initialized(self) -> bool:
@@ -296,19 +330,21 @@ class NavFilter:
 
     @property
     def x(self) -> FloatArray:
-        """A copy of the 19-state mean (layout in ``estimator.model``)."""
+        """A copy of the state mean: 19 states, 22 with ``ahrs_offset`` (layout in ``estimator.model``)."""
         return self._x.copy()
 
     @property
     def P(self) -> FloatArray:
-        """A copy of the 19x19 state covariance."""
+        """A copy of the state covariance (19x19, or 22x22 with ``ahrs_offset``)."""
         return self._P.copy()
 
     def set_covariance(self, P: FloatArray) -> None:
-        """Replace P (recovery tools and tests); must be (19, 19) and finite, is symmetrised."""
+        """Replace P (recovery tools and tests); must be (n, n) (n = 19, or 22 with ahrs_offset) and finite;
+        is symmetrised."""
         P = np.asarray(P, dtype=np.float64)
-        if P.shape != (M.N_STATE, M.N_STATE) or not np.isfinite(P).all():
-            raise ValueError("P must be a finite (19, 19) array")
+        n = self._n
+        if P.shape != (n, n) or not np.isfinite(P).all():
+            raise ValueError(f"P must be a finite ({n}, {n}) array")
         self._P = 0.5 * (P + P.T)
 
     def counters(self) -> dict[str, int]:
@@ -364,13 +400,16 @@ class NavFilter:
         qn = float(np.sqrt(q4 @ q4))
         if p3 is None or v3 is None or not np.isfinite(q4).all() or not qn > 1e-6:
             raise ValueError("initialize: position, velocity and quaternion must be finite (q non-zero)")
-        x = np.zeros(M.N_STATE)
+        n = self._n
+        x = np.zeros(n)
         if keep_biases and self._initialized:
-            x[10:19] = self._x[10:19]
+            x[10:n] = self._x[10:n]
         x[M.POS], x[M.VEL] = p3, v3
         x[M.QUAT] = q4 / qn * (1.0 if q4[0] >= 0.0 else -1.0)
         cfg = self.config
-        d = np.zeros(M.N_STATE)
+        d = np.zeros(n)
+        if n > M.N_STATE:
+            d[M.AHRS_O] = self._offset_var(cfg)
         d[M.POS] = cfg.init_pos_sigma_m**2
         d[M.VEL] = cfg.init_vel_sigma_mps**2
         d[M.ACC_B] = cfg.init_acc_bias_sigma_mps2**2
@@ -396,8 +435,15 @@ class NavFilter:
         """Q (additive form) and Qn (augmented form) parts that depend only on dt; cached."""
         cfg = self.config
         qa, qg = cfg.acc_noise_density**2, cfg.gyro_noise_density**2
-        Q = np.zeros((M.N_STATE, M.N_STATE))
+        n = self._n
+        Q = np.zeros((n, n))
         i3 = np.eye(3)
+        if n > M.N_STATE:  # exact first-order Gauss-Markov discretisation of the AHRS offset
+            phi = math.exp(-dt / cfg.ahrs_offset_tau_s)
+            self._offset_phi = phi
+            Q[M.AHRS_O, M.AHRS_O] = np.diag(self._offset_var(cfg) * (1.0 - phi * phi))
+        else:
+            self._offset_phi = 1.0
         # white acceleration noise integrated into v and p (isotropic, so C Qa C^T = Qa)
         Q[M.POS, M.POS] = qa * dt**3 / 3.0 * i3
         Q[M.POS, M.VEL] = Q[M.VEL, M.POS] = qa * dt**2 / 2.0 * i3
@@ -482,6 +528,7 @@ class NavFilter:
             if cfg.augmented:
 
                 nidx, full = self._noise_idx, len(self._noise_idx) == M.N_NOISE
+                phi = self._offset_phi
 
                 def fa(X: FloatArray, Wa: FloatArray) -> FloatArray:
                     if full:
@@ -491,19 +538,23 @@ class NavFilter:
                         W[:, nidx] = Wa
                     return M.propagate(
                         X, acc, gyro, dt, grav, awnb=awnb, accel_scale=scale,
-                        rate_corr_body_radps=rate_corr, acc_corr_ned_mps2=acc_corr, W=W,
+                        rate_corr_body_radps=rate_corr, acc_corr_ned_mps2=acc_corr, W=W, offset_phi=phi,
                     )
 
                 q = x[M.QUAT]
                 jit = self._zeros_nn.copy()  # the norm-direction jitter only (the noise is in the points)
                 jit[M.QUAT, M.QUAT] = (cfg.quat_jitter * q)[:, None] * q[None, :]
+                if self._n > M.N_STATE:  # the AHRS offset's Gauss-Markov noise, additive (it enters no other state)
+                    jit[M.AHRS_O, M.AHRS_O] = self._Q_base[M.AHRS_O, M.AHRS_O]
                 x_new, P_new = predict_augmented(x, P, fa, self._Qn, self._sp_aug_pred, M.state_mean, None, jit)
             else:
+
+                phi = self._offset_phi
 
                 def f(X: FloatArray) -> FloatArray:
                     return M.propagate(
                         X, acc, gyro, dt, grav, awnb=awnb, accel_scale=scale,
-                        rate_corr_body_radps=rate_corr, acc_corr_ned_mps2=acc_corr,
+                        rate_corr_body_radps=rate_corr, acc_corr_ned_mps2=acc_corr, offset_phi=phi,
                     )
 
                 x_new, P_new = predict_additive(x, P, f, self._additive_Q(x[M.QUAT]), self._sp, M.state_mean)
@@ -530,7 +581,7 @@ class NavFilter:
         """
         c = self.config
         va, vr = c.gap_acc_sigma_mps2**2, c.gap_rate_sigma_radps**2
-        Q = np.zeros((M.N_STATE, M.N_STATE))
+        Q = np.zeros((self._n, self._n))
         i3 = np.eye(3)
         Q[M.POS, M.POS] = va * miss_s**4 / 4.0 * i3
         Q[M.POS, M.VEL] = Q[M.VEL, M.POS] = va * miss_s**3 / 2.0 * i3
@@ -562,7 +613,7 @@ class NavFilter:
         sp = self._sp_aug_upd.get(m)
         if sp is None:
             c = self.config
-            sp = SigmaPoints(M.N_STATE + m, c.ukf_alpha, c.ukf_beta, c.ukf_kappa)
+            sp = SigmaPoints(self._n + m, c.ukf_alpha, c.ukf_beta, c.ukf_kappa)
             self._sp_aug_upd[m] = sp
         return sp
 
@@ -736,7 +787,7 @@ class NavFilter:
         nu_star[iv : iv + 3] = dv  # Fig. 9 step 4.6.2: y*_v - y_hat_v = v+ - v-
         x[M.VEL] += dv
         x[M.POS] += K[M.POS] @ nu_star  # Fig. 9 step 4.6.3
-        x[6:19] += K[6:19] @ nu  # Fig. 9 step 4.6.4
+        x[6:] += K[6:] @ nu  # Fig. 9 step 4.6.4 (and the AHRS offset states, when present)
         return x
 
     @staticmethod

@@ -13,6 +13,9 @@ ACC_B  10:13     a_b, accelerometer random-walk bias, body, m/s^2 (eqs. 8-9)
 ACC_W  13:16     a_w, acceleration white noise bias, body, m/s^2 (eqs. 10-11); dimensionless
                  scale factor in the AS variant
 GYR_B  16:19     omega_b, gyro random-walk bias, body, rad/s (eqs. 17, 19-20)
+AHRS_O 19:22     optional (``FilterConfig.ahrs_offset``, not in the paper): the slowly varying offset
+                 of the IMU's own attitude output, body-frame small angles, rad (first-order
+                 Gauss-Markov); present only in a filter built with it (22 states)
 ====== ========= ======================================================================
 
 Process noise rows of the augmented form (``NOISE_*``, 15 columns): accelerometer white noise
@@ -40,6 +43,8 @@ QUAT = slice(6, 10)
 ACC_B = slice(10, 13)
 ACC_W = slice(13, 16)
 GYR_B = slice(16, 19)
+AHRS_O = slice(19, 22)
+N_STATE_AHRS_OFFSET = 22
 
 N_NOISE = 15
 NOISE_ACC = slice(0, 3)
@@ -168,6 +173,7 @@ def propagate(
     rate_corr_body_radps: FloatArray | None = None,
     acc_corr_ned_mps2: FloatArray | None = None,
     W: FloatArray | None = None,
+    offset_phi: float = 1.0,
 ) -> FloatArray:
     """Discrete process model of eq. (13) over one IMU step, every sigma point at once.
 
@@ -181,6 +187,7 @@ def propagate(
     - biases: eqs. (9), (11), (20): constant over the step, plus the noise increments ``W`` (augmented).
 
     ``W`` ``(N, 15)`` holds the process-noise rows of the augmented form (None: additive form).
+    With the AHRS-offset columns (``X`` ``(N, 22)``) they decay by ``offset_phi`` = e^(-dt/tau).
     The products are written as outer products times constant tensors (``_XI_BILIN``,
     ``_ROT_TRILIN``): about 35 numpy calls per step for the whole batch (the hot path).
     """
@@ -206,7 +213,7 @@ def propagate(
     if accel_scale:
         a_bar = acc_body_mps2[:, None] * (1.0 + Z[ACC_W]) - Z[ACC_B]  # AS variant of eq. (10)
     else:
-        a_bar = acc_body_mps2[:, None] - (_SEL_AB_AW_T if awnb else _SEL_AB_T) @ Z  # Lau et al. eq. (10)
+        a_bar = acc_body_mps2[:, None] - (_SEL_AB_AW_T if awnb else _SEL_AB_T) @ Z[:N_STATE]  # Lau et al. eq. (10)
     if W is not None:
         a_bar -= WT[NOISE_ACC]  # n_b
     # C_b^n at the middle of the step: q + q+ (|q| = |q+|) is the exact half-way rotation, so
@@ -225,6 +232,8 @@ def propagate(
         Z[ACC_B] += WT[NOISE_ACC_B]
         Z[ACC_W] += WT[NOISE_ACC_W]
         Z[GYR_B] += WT[NOISE_GYR_B]
+    if offset_phi != 1.0 and Z.shape[0] > N_STATE:
+        Z[AHRS_O] *= offset_phi  # first-order Gauss-Markov AHRS offset (not in the paper)
     out: FloatArray = Z.T
     return out
 
@@ -281,6 +290,8 @@ def h_attitude(X: FloatArray, q_meas_wxyz: FloatArray) -> FloatArray:
 
     The measurement value is then 0 (3 components instead of a 4-component quaternion whose norm
     direction carries no information); sign-aligned by construction (the log takes |w|).
+    With the AHRS-offset columns the unit is modelled as reporting ``q ⊗ exp(o)``, so ``o`` is added
+    (the residual of ``conj(q ⊗ exp(o)) ⊗ q`` is ``-o``).
     """
     qc = np.array([q_meas_wxyz[0], -q_meas_wxyz[1], -q_meas_wxyz[2], -q_meas_wxyz[3]])
     # rows conj(q_meas) ⊗ q_i = L(qc) q_i
@@ -291,6 +302,8 @@ def h_attitude(X: FloatArray, q_meas_wxyz: FloatArray) -> FloatArray:
     ang = 2.0 * np.arctan2(s, np.abs(w))
     scale = np.where(s > 1e-12, ang / np.maximum(s, 1e-300), 2.0) * np.where(w < 0.0, -1.0, 1.0)
     out: FloatArray = d[:, 1:] * scale[:, None]
+    if X.shape[1] > N_STATE:
+        out = out + X[:, AHRS_O]
     return out
 
 

@@ -4,7 +4,7 @@ The truth is integrated with the filter's own discrete process model (``estimato
 from noise-free IMU signals, so the filter model is exact and any inconsistency is the filter's.
 Sensors: IMU = truth + constant bias + white noise (per-sample sigma = density / sqrt(dt)); GNSS
 antenna position/velocity (eqs. (21)-(22) with a lever arm) + white noise; AHRS attitude = truth
-rotated by a white small-angle error.
+rotated by a white small-angle error (and optionally by a constant offset, body frame).
 """
 
 from __future__ import annotations
@@ -49,6 +49,7 @@ def simulate(
     att_sigma: tuple[float, float, float] = (0.0175, 0.0175, 0.035),
     lever_body_m: tuple[float, float, float] = (0.0, 0.0, 0.0),
     vel_present: bool = True,
+    att_offset_rad: tuple[float, float, float] = (0.0, 0.0, 0.0),
 ) -> SimData:
     rng = np.random.default_rng(seed)
     dt = 0.01
@@ -65,6 +66,7 @@ def simulate(
     gnss: dict[int, GnssFix] = {}
     att: dict[int, AttitudeSample] = {}
     sa, sg = acc_density / np.sqrt(dt), gyro_density / np.sqrt(dt)
+    q_off = quat_exp(np.array(att_offset_rad))  # the unit reports q ⊗ exp(o)
     for k in range(n + 1):
         pos[k], vel[k], quat[k] = x[0, M.POS], x[0, M.VEL], x[0, M.QUAT]
         t = k * dt
@@ -95,7 +97,7 @@ def simulate(
             )
         if k > 0 and k % att_every == 5 % att_every:
             dq = quat_exp(np.array(att_sigma) * rng.standard_normal(3))
-            att[k] = AttitudeSample(int(t_us[k]), quat_multiply(quat[k], dq))
+            att[k] = AttitudeSample(int(t_us[k]), quat_multiply(quat_multiply(quat[k], q_off), dq))
         if k < n:
             x = M.propagate(x, f_true, w_true, dt, G_NED)
     return SimData(t_us, pos, vel, quat, imu, gnss, att, ab, wb)

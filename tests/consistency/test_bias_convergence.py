@@ -14,12 +14,17 @@ BIAS = (0.12, -0.08, 0.15)
 
 
 class TestBiasConvergence:
-    """A known constant accelerometer bias is recovered as a_b + a_w when GPS is available."""
+    """A known constant accelerometer bias is recovered as a_b + a_w when GPS is available.
+
+    At rest a horizontal accelerometer bias and a tilt are one observable sum; the default filter's
+    AHRS-offset states (tests/unit/test_ahrs_offset.py) then share it with the attitude input's
+    offset, so the split into a_b is checked with those states off.
+    """
 
     @pytest.mark.parametrize(
         "cfg",
-        [FilterConfig(), FilterConfig.paper(), FilterConfig.benchmark()],
-        ids=["default", "paper", "benchmark"],
+        [FilterConfig().replace(ahrs_offset=False), FilterConfig.paper(), FilterConfig.benchmark()],
+        ids=["default-no-offset", "paper", "benchmark"],
     )
     def test_stationary_constant_bias(self, cfg: FilterConfig) -> None:
         """After 60 s at rest the estimated total bias is within 0.015 m/s^2 of the truth per axis."""

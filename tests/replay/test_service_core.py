@@ -101,7 +101,7 @@ class TestFaults:
         b.run(3.0)
         f = b.core.filter
         assert f is not None and f.initialized
-        f.set_covariance(-np.eye(19))
+        f.set_covariance(-np.eye(f.P.shape[0]))
         b.run(2.0)
         assert b.core.counters["filter_fault"] >= 1
         vpe = b.vpe()
