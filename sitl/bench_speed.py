@@ -7,7 +7,9 @@ for the process, eqs. (21)-(22) for a 6-component GNSS position+velocity measure
 point at a time (that is its API); the project evaluates the whole batch at once.
 
 Configurations:
-- ``default``: ``FilterConfig()`` (additive noise, PPS). FilterPy: additive UKF on the 19 states.
+- ``default``: ``FilterConfig()`` with its AHRS-offset states off (additive noise, PPS; the 19 states
+  of the paper). FilterPy: additive UKF on the 19 states.
+- ``product``: ``FilterConfig()`` as shipped (22 states: the AHRS offset added); the project only.
 - ``augmented``: ``FilterConfig.paper()`` (process noise in the sigma points, eqs. (23)-(24), and
   augmented measurement updates). FilterPy has no augmented form: it runs the equivalent augmented
   state (19 + the paper's non-zero process-noise terms; the noise block of P reset to Qn before
@@ -17,7 +19,8 @@ Printed: IMU steps per second (process CPU time, one thread) for each, the ratio
 largest position difference between FilterPy and the project (PPS off, FilterPy has no PPS) at the
 end of FilterPy's stream (they differ slightly because FilterPy reuses the predicted sigma points
 for the update where the project redraws them). The final line is
-``speed: project=<steps/s> filterpy=<steps/s> ratio=<x>`` for the default configuration.
+``speed: project=<steps/s> filterpy=<steps/s> ratio=<x> product=<steps/s>``: the first three for the
+19-state default (the same model on both sides), the last for the 22-state product.
 """
 
 from __future__ import annotations
@@ -169,17 +172,18 @@ def run(args: argparse.Namespace) -> int:
             have_filterpy = False
     imu, gnss = _stream(args.seconds, args.seed)
     imu_fp, gnss_fp = _stream(args.filterpy_seconds, args.seed)
-    print(f"19-state model, IMU 100 Hz, GNSS pos+vel 10 Hz; project {args.seconds:g} s, "
+    print(f"19-state model (22 in the product row), IMU 100 Hz, GNSS pos+vel 10 Hz; project {args.seconds:g} s, "
           f"FilterPy {args.filterpy_seconds:g} s of data; IMU steps per CPU second (one thread)")
     print(f"{'configuration':<34} {'project':>10} {'filterpy':>10} {'ratio':>8} {'|dp| m':>8}")
     results: dict[str, tuple[float, float]] = {}
     for name, cfg, aug in (
-        ("default (FilterConfig())", FilterConfig(), False),
+        ("default (FilterConfig())", FilterConfig().replace(ahrs_offset=False), False),
+        ("product (22 states)", FilterConfig(), False),
         ("augmented (FilterConfig.paper())", FilterConfig.paper(), True),
     ):
         proj, _ = _time_project(cfg, imu, gnss)
         fp, dp = float("nan"), float("nan")
-        if have_filterpy:
+        if have_filterpy and not cfg.ahrs_offset:
             fp, x_fp = _time_filterpy(cfg, imu_fp, gnss_fp, aug)
             # same model check: the project (PPS off, as FilterPy has no PPS) on FilterPy's stream
             _, x_pr = _time_project(cfg.replace(pps=False), imu_fp, gnss_fp)
@@ -187,5 +191,6 @@ def run(args: argparse.Namespace) -> int:
         results[name] = (proj, fp)
         print(f"{name:<34} {proj:>10.0f} {fp:>10.0f} {proj / fp:>8.1f} {dp:>8.1e}")
     proj, fp = results["default (FilterConfig())"]
-    print(f"speed: project={proj:.0f} filterpy={fp:.0f} ratio={proj / fp:.1f}")
+    product = results["product (22 states)"][0]
+    print(f"speed: project={proj:.0f} filterpy={fp:.0f} ratio={proj / fp:.1f} product={product:.0f}")
     return 0
