@@ -127,6 +127,8 @@ def filter_config_from(cfg: Config, base: FilterConfig | None = None) -> FilterC
         ("filter.outage_pos_noise_m", "gnss_outage_pos_sigma_m"),
         ("filter.accel_noise_density", "acc_noise_density"),
         ("filter.gyro_noise_density", "gyro_noise_density"),
+        ("filter.accel_bias_rw", "acc_bias_rw"),
+        ("filter.gyro_bias_rw", "gyro_bias_rw"),
         ("filter.attitude_rp_noise_rad", "att_sigma_rp_rad"),
         ("filter.attitude_yaw_noise_rad", "att_sigma_yaw_rad"),
         ("filter.attitude_offset_rp_rad", "ahrs_offset_sigma_rp_rad"),

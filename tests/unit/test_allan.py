@@ -185,6 +185,14 @@ class TestCli:
         acc_keys = [k for k in flat if "acc" in k]
         assert acc_keys and flat[acc_keys[0]] == pytest.approx(N_TRUE, rel=0.2)
         assert "m/s^2/sqrt(Hz)" in text
+        # the bias random walks (K) are settings too, and reach the filter
+        assert {"filter.accel_bias_rw", "filter.gyro_bias_rw"} <= set(flat), text
+        assert "no such key" not in text
+        from companion.service import filter_config_from
+
+        fc = filter_config_from(service_config.build_config(overrides=flat))
+        assert fc.acc_bias_rw == flat["filter.accel_bias_rw"] > 0.0
+        assert fc.gyro_bias_rw == flat["filter.gyro_bias_rw"] > 0.0
 
     def test_plot_window_and_channels(self, tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
         """--window and --channels select the data; --plot writes a PNG."""
