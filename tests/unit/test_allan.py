@@ -191,8 +191,9 @@ class TestCli:
         from companion.service import filter_config_from
 
         fc = filter_config_from(service_config.build_config(overrides=flat))
-        assert fc.acc_bias_rw == flat["filter.accel_bias_rw"] > 0.0
-        assert fc.gyro_bias_rw == flat["filter.gyro_bias_rw"] > 0.0
+        acc_k, gyro_k = float(flat["filter.accel_bias_rw"]), float(flat["filter.gyro_bias_rw"])
+        assert acc_k > 0.0 and gyro_k > 0.0
+        assert fc.acc_bias_rw == acc_k and fc.gyro_bias_rw == gyro_k
 
     def test_plot_window_and_channels(self, tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
         """--window and --channels select the data; --plot writes a PNG."""
