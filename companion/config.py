@@ -295,6 +295,9 @@ SCHEMA: tuple[Key, ...] = (
         "with an autopilot key: accept only signed traffic on the autopilot link (same rules as the GCS's)"),
     Key("security", "autopilot_signing_link_id", int, 2, "",
         "link_id in the signatures the companion sends to the autopilot", 0, 255),
+    Key("security", "signing_state_folder", str, "auto", "",
+        "where the signing timestamps survive a restart (signing-<link>.json): auto = $STATE_DIRECTORY "
+        "(systemd's StateDirectory, /var/lib/companion), else not kept; empty = not kept; or a folder"),
     Key("security", "param_sysids", str, "255,vehicle", "",
         "system ids allowed to set parameters and command the companion: comma-separated ids 1..255, "
         "`vehicle` = the autopilot's own id; empty = nobody"),

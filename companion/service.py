@@ -1124,6 +1124,7 @@ class Service:
             p.robust_parsing = True
             self._parsers[name] = p
         self.signing: dict[str, Any] = {}  # link name -> companion.signing.LinkSigning (docs/security.md)
+        self._signing_saved: dict[str, Any] = {}  # the state last written per link
         self._setup_security()
         self.sources: list[Any] = []
         self._rx_host_us = 0
@@ -1230,10 +1231,57 @@ class Service:
             link_id = int(self.cfg[f"security.{name}_signing_link_id"])
             self.signing[name] = LinkSigning(key, link_id=link_id, require=require)
             del key
+            self._restore_signing(name)
             # with signing required a UDP reply address is taken only from a correctly signed datagram, so
             # an unsigned sender cannot divert the traffic to itself
             self.links[name].hold_peer = require
             self.log.info(f"{name}_signing", require=require, link_id=link_id)
+
+    def _signing_state_path(self, name: str) -> Any:
+        """``signing-<link>.json`` in ``security.signing_state_folder`` (auto: $STATE_DIRECTORY), or None."""
+        import os
+        from pathlib import Path
+
+        folder = str(self.cfg["security.signing_state_folder"])
+        if folder == "auto":
+            folder = os.environ.get("STATE_DIRECTORY", "").split(":")[0]
+        return Path(folder) / f"signing-{name}.json" if folder else None
+
+    def _restore_signing(self, name: str) -> None:
+        from companion.signing import load_state
+
+        path = self._signing_state_path(name)
+        if path is None:
+            self.log.warning("signing_state_not_kept", link=name,
+                             hint="set security.signing_state_folder: a frame captured in the minute before a "
+                                  "restart would be accepted once after it (docs/security.md)")
+            return
+        try:
+            state = load_state(path)
+            n = 0 if state is None else self.signing[name].restore(state)
+        except ValueError as exc:  # a damaged file costs the replay memory, not the service
+            self.core.counters["signing_state_bad"] += 1
+            self.log.error("signing_state_bad", link=name, path=str(path), error=str(exc))
+            return
+        self._signing_saved[name] = self.signing[name].state()
+        self.log.info("signing_state_restored", link=name, path=str(path), streams=n, found=state is not None)
+
+    def _save_signing(self) -> None:
+        """Write each link's signing state when it changed (1 Hz from the ticker, and at shutdown)."""
+        from companion.signing import save_state
+
+        for name, sec in self.signing.items():
+            path = self._signing_state_path(name)
+            state = sec.state()
+            if path is None or state == self._signing_saved.get(name):
+                continue
+            try:
+                path.parent.mkdir(parents=True, exist_ok=True)
+                save_state(path, state)
+                self._signing_saved[name] = state
+            except OSError as exc:
+                self.core.counters["signing_state_write_failed"] += 1
+                self.log.error("signing_state_write_failed", link=name, path=str(path), error=str(exc))
 
     def _admit(self, name: str, m: Any) -> bool:
         """Whether a message received on a signing link is accepted; refusals are counted."""
@@ -1283,10 +1331,14 @@ class Service:
 
     async def _ticker(self) -> None:
         started_s = time.monotonic()
+        next_save_s = started_s + 1.0
         while True:
             self.core.tick(time.monotonic_ns() // 1000)
             if self.notifier is not None:  # READY=1 once the links are open, then STATUS= on mode changes
                 self.notifier.on_service_tick(self, started_s, time.monotonic())
+            if self.signing and time.monotonic() >= next_save_s:
+                next_save_s += 1.0
+                self._save_signing()
             await asyncio.sleep(0.05)
 
     async def _flusher(self) -> None:
@@ -1366,6 +1418,8 @@ class Service:
                 loop.remove_signal_handler(sig)
             if self.notifier is not None:
                 self.notifier.stopping()
+            if self.signing:
+                self._save_signing()
             if self.recorder is not None:
                 self.recorder.close()
             lat = sorted(self.latency_us)

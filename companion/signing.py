@@ -23,12 +23,18 @@ Key file formats (``security.signing_key_format``):
 - ``raw``: the file holds exactly the 32 key bytes.
 
 The file must be a regular file that neither group nor others can access (``chmod 600``).
+
+Across a restart (``security.signing_state_folder``) the newest timestamps are kept in a small JSON
+file per link (``signing-<link>.json``, mode 600, written atomically; no key material): without it a
+frame captured in the minute before a restart would be accepted once more after it, and a companion
+whose clock starts behind (no RTC) would sign with timestamps its peers take for replays.
 """
 
 from __future__ import annotations
 
 import hashlib
 import hmac
+import json
 import os
 import stat
 import struct
@@ -197,6 +203,37 @@ class LinkSigning:
         self._timestamp = max(self._timestamp, ts)
         return "signed"
 
+    # ------------------------------------------------------------------ persistence
+    def state(self) -> dict[str, object]:
+        """What must survive a restart: the newest timestamp known and each stream's last one (no key)."""
+        return {"version": 1, "timestamp": self._timestamp,
+                "streams": [[lk, sy, co, ts] for (lk, sy, co), ts in self._streams.items()]}
+
+    def restore(self, state: object) -> int:
+        """Merge a :meth:`state` (the newer of each timestamp wins); returns the streams restored.
+
+        ValueError, state untouched, for anything that is not such a state."""
+        if not isinstance(state, dict) or state.get("version") != 1:
+            raise ValueError("not a signing state (version 1)")
+        ts = state.get("timestamp")
+        streams = state.get("streams")
+        if not isinstance(ts, int) or isinstance(ts, bool) or not 0 <= ts < 1 << 48 or not isinstance(streams, list):
+            raise ValueError("signing state: bad timestamp or streams")
+        parsed: list[tuple[tuple[int, int, int], int]] = []
+        for item in streams:
+            if (not isinstance(item, list) or len(item) != 4
+                    or not all(isinstance(v, int) and not isinstance(v, bool) for v in item)
+                    or not all(0 <= v < 256 for v in item[:3]) or not 0 <= item[3] < 1 << 48):
+                raise ValueError(f"signing state: bad stream entry {item!r}"[:120])
+            parsed.append(((item[0], item[1], item[2]), item[3]))
+        self._timestamp = max(self._timestamp, ts)
+        for stream, last in parsed[-self._max_streams:]:
+            self._streams[stream] = max(last, self._streams.get(stream, 0))
+            self._streams.move_to_end(stream)
+        while len(self._streams) > self._max_streams:
+            self._streams.popitem(last=False)
+        return len(parsed)
+
     def admits_unsigned(self, kind: str) -> bool:
         """Whether an unsigned message of this type is accepted (and routed) on this link."""
         if self.require:
@@ -204,7 +241,36 @@ class LinkSigning:
         return kind not in PROTECTED
 
 
+def save_state(path: str | Path, state: dict[str, object]) -> None:
+    """Write a signing state atomically (temporary file, fsync, rename), readable by the owner only."""
+    p = Path(path)
+    tmp = p.with_name(p.name + ".tmp")
+    fd = os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o600)
+    try:
+        os.write(fd, json.dumps(state, separators=(",", ":")).encode())
+        os.fsync(fd)
+    finally:
+        os.close(fd)
+    os.replace(tmp, p)
+
+
+def load_state(path: str | Path) -> object | None:
+    """The JSON in a signing state file; None when there is none. ValueError when unreadable or not JSON."""
+    p = Path(path)
+    try:
+        data = p.read_bytes()[: 1 << 20]
+    except FileNotFoundError:
+        return None
+    except OSError as exc:
+        raise ValueError(f"cannot read: {exc.strerror}") from None
+    try:
+        out: object = json.loads(data)
+    except (UnicodeDecodeError, json.JSONDecodeError) as exc:
+        raise ValueError(f"not JSON: {exc}"[:120]) from None
+    return out
+
+
 __all__ = [
-    "PROTECTED", "UNSIGNED_HARMLESS", "KeyFileError", "LinkSigning", "key_from_file", "passphrase_to_key",
-    "signing_timestamp",
+    "PROTECTED", "UNSIGNED_HARMLESS", "KeyFileError", "LinkSigning", "key_from_file", "load_state",
+    "passphrase_to_key", "save_state", "signing_timestamp",
 ]

@@ -497,3 +497,60 @@ def test_autopilot_link_signing(tmp_path: Path) -> None:
     # unchanged from the default; the spoofed PX4 heartbeat was not taken
     assert res["dop"] == float(build_config()["outage.dop_threshold"]) and res["kind"] == "ardupilot"
     assert res["counters"]["autopilot_unsigned_rejected"] >= 1 and res["spoofer_rx"] == 0
+
+
+def test_replay_memory_survives_a_restart(tmp_path: Path) -> None:
+    """security.signing_state_folder: a signed PARAM_SET captured before a restart is a replay after it
+    (the second run refuses it and keeps the value set later); with the folder empty it would be taken."""
+    key_file = tmp_path / "gcs.key"
+    key_file.write_text(PASSPHRASE + "\n")
+    key_file.chmod(0o600)
+    state = tmp_path / "state"
+    base = {"link.autopilot": "udpin:127.0.0.1:0", "link.gcs": "udpin:127.0.0.1:0", "recorder.enabled": False,
+            "security.gcs_signing_key_file": str(key_file)}
+
+    async def one_run(cfg: Any, frames: list[bytes], send_new: float | None) -> dict[str, Any]:
+        from tests.replay.test_service_peer import NullLog
+
+        svc = Service(cfg, NullLog(), reset_counter_start=0)
+        task = asyncio.create_task(svc.run())
+        loop = asyncio.get_running_loop()
+        gport = await wait_port(svc, "gcs")
+        st = Station(255, KEY)
+        await loop.create_datagram_endpoint(functools.partial(lambda s: s, st), remote_addr=("127.0.0.1", gport))
+        t0 = time.monotonic()
+        if send_new is not None:
+            frames.append(st.send(st.mav.param_set_encode(1, 197, b"NAV_GPS_TOUT", send_new, REAL32)))
+            await _param_answer(st, "NAV_GPS_TOUT", t0)
+        else:
+            for f in frames:
+                st.transport.sendto(f)
+            c = svc.core.counters
+            await wait_until(lambda: c["gcs_replay_rejected"] >= 1 or svc.core.cfg["outage.gps_timeout_s"] == 2.5,
+                             3.0)
+            await asyncio.sleep(0.2)
+        out = {"counters": dict(svc.core.counters), "tout": svc.core.cfg["outage.gps_timeout_s"]}
+        svc.stop()
+        await asyncio.wait_for(task, 5.0)
+        st.transport.close()
+        return out
+
+    frames: list[bytes] = []
+    def cfg() -> Any:  # a fresh one per run: a PARAM_SET changes the Config object it is applied to
+        return build_config(None, {**base, "security.signing_state_folder": str(state)})
+
+    first = asyncio.run(one_run(cfg(), frames, 2.5))
+    assert first["tout"] == 2.5 and len(frames) == 1
+    saved = state / "signing-gcs.json"
+    assert saved.exists() and saved.stat().st_mode & 0o777 == 0o600
+    again = asyncio.run(one_run(cfg(), frames, None))  # the captured frame, replayed after the restart
+    assert again["counters"]["gcs_replay_rejected"] == 1, again["counters"]
+    assert again["tout"] == float(build_config()["outage.gps_timeout_s"])  # not applied
+    forgetful = asyncio.run(one_run(build_config(None, {**base, "security.signing_state_folder": ""}), frames, None))
+    assert forgetful["counters"].get("gcs_replay_rejected", 0) == 0  # the limit the state file removes
+    assert forgetful["tout"] == 2.5
+    # a damaged state file is counted and logged; the service starts and the frame is taken (memory lost)
+    saved.write_bytes(b'{"version": 1, "timestamp": "soon"')
+    damaged = asyncio.run(one_run(cfg(), frames, None))
+    assert damaged["counters"]["signing_state_bad"] == 1 and damaged["tout"] == 2.5
+    assert saved.read_bytes().startswith(b'{"version":1')  # rewritten whole at the next save

@@ -18,7 +18,9 @@ from companion.signing import (
     KeyFileError,
     LinkSigning,
     key_from_file,
+    load_state,
     passphrase_to_key,
+    save_state,
     signing_timestamp,
 )
 
@@ -251,3 +253,60 @@ class TestParamCheckHook:
         assert asked == [("outage.dop_threshold", 7.0), ("outage.dop_threshold", 6.0)]
         _, why = ps.set("NAV_DOP_THRESH", 1000.0)  # out of range: refused before the check is asked
         assert "expected" in why and len(asked) == 2
+
+
+class TestPersistence:
+    """The replay memory survives a restart through ``state``/``restore`` and a mode-600 JSON file."""
+
+    def test_a_frame_from_before_the_restart_is_a_replay_after_it(self, tmp_path: Path) -> None:
+        frame = param_set(signed_sender(KEY))
+        before = LinkSigning(KEY)
+        assert before.check(frame) == "signed"
+        path = tmp_path / "signing-gcs.json"
+        save_state(path, before.state())
+        assert LinkSigning(KEY).check(frame) == "signed"  # what a restart without the file accepts
+        after = LinkSigning(KEY)
+        assert after.restore(load_state(path)) == 1
+        assert after.check(frame) == "replay"
+        assert after.check(param_set(signed_sender(KEY))) == "signed"  # a fresh frame of that stream
+
+    def test_file_is_owner_only_and_holds_no_key(self, tmp_path: Path) -> None:
+        s = LinkSigning(KEY)
+        s.check(param_set(signed_sender(KEY)))
+        s.sign(param_set(mav2.MAVLink(None, srcSystem=1, srcComponent=197)))
+        path = tmp_path / "signing-gcs.json"
+        save_state(path, s.state())
+        assert path.stat().st_mode & 0o777 == 0o600
+        data = path.read_bytes()
+        assert KEY not in data and KEY.hex().encode() not in data and PASS.encode() not in data
+        assert not list(tmp_path.glob("*.tmp"))
+
+    def test_outgoing_timestamps_keep_increasing_when_the_clock_starts_behind(self, tmp_path: Path) -> None:
+        """A mini-PC without an RTC may boot with an old clock: signatures still go forward."""
+        first = LinkSigning(KEY, clock=lambda: 1.7e9)
+        out1 = first.sign(param_set(mav2.MAVLink(None, srcSystem=1, srcComponent=197)))
+        assert out1 is not None
+        path = tmp_path / "s.json"
+        save_state(path, first.state())
+        second = LinkSigning(KEY, clock=lambda: 1.6e9)  # three years behind
+        second.restore(load_state(path))
+        out2 = second.sign(param_set(mav2.MAVLink(None, srcSystem=1, srcComponent=197)))
+        assert out2 is not None
+        assert int.from_bytes(out2[-12:-6], "little") > int.from_bytes(out1[-12:-6], "little")
+
+    @pytest.mark.parametrize("content", [b"", b"{", b"[]", b'{"version": 2}', b'{"version": 1, "timestamp": -1, '
+                                         b'"streams": []}', b'{"version": 1, "timestamp": 5, "streams": [[1, 2]]}',
+                                         b'{"version": 1, "timestamp": 5, "streams": [[1, 2, 300, 4]]}',
+                                         b'{"version": 1, "timestamp": true, "streams": []}', b"\xff\xfe"])
+    def test_bad_files_are_a_clear_error_and_change_nothing(self, tmp_path: Path, content: bytes) -> None:
+        path = tmp_path / "s.json"
+        path.write_bytes(content)
+        s = LinkSigning(KEY)
+        s.check(param_set(signed_sender(KEY)))
+        before = s.state()
+        with pytest.raises(ValueError):
+            s.restore(load_state(path))
+        assert s.state() == before
+
+    def test_missing_file_is_none(self, tmp_path: Path) -> None:
+        assert load_state(tmp_path / "none.json") is None
