@@ -1401,6 +1401,11 @@ class Service:
                 pass
         self.log.info("service_start", autopilot=self.cfg["link.autopilot"], gcs=self.cfg["link.gcs"] or None,
                       imu=self.cfg["inputs.imu"], gps=self.cfg["inputs.gps"])
+        from companion.config import KEYS
+
+        # what this flight ran with, where it differs from the defaults (paths only: no key material is in Config)
+        self.log.info("config_not_default", **{path: value for path, value in self.cfg.as_dict().items()
+                                               if path in KEYS and value != KEYS[path].default})
         try:
             async with asyncio.TaskGroup() as tg:
                 for link in self.links.values():

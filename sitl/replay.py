@@ -529,9 +529,21 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--no-plot", action="store_true", help="skip the figure")
     parser.add_argument("--live", action="store_true", help="show a live status line")
     parser.add_argument("--service-arg", action="append", default=[], help="extra argument for a spawned service")
+    parser.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
+                        help="service configuration override (section.key=value; repeatable), for --offline and "
+                             "--spawn alike")
     parser.add_argument("--fault", action="append", default=[], metavar="NAME[:ARGS]",
                         help="inject a fault on the autopilot's side (repeatable), e.g. loss:0.2:5, imugap:20:2, "
                              "spoof:25:50, reboot:30, linkdown:20:3; see sitl/faults.py")
+
+
+def _replay_config(inp: ReplayInput, sets: list[str]) -> Any:
+    """The offline service configuration: the source's settings (lever arm...), then the user's ``--set``."""
+    from companion.config import build_config
+
+    given = {text.partition("=")[0].strip() for text in sets}
+    base = {"recorder.enabled": False, **inp.service_settings()}
+    return build_config(overrides={k: v for k, v in base.items() if k not in given}, sets=sets)
 
 
 def run(args: argparse.Namespace) -> int:
@@ -545,6 +557,8 @@ def run(args: argparse.Namespace) -> int:
             raise ValueError("link faults (loss, dup, reorder, jitter, corrupt, linkdown) need the UDP link: "
                              "drop --offline")
         inp = plan.apply_input(inp)
+        sets = list(getattr(args, "set", []) or [])
+        cfg = _replay_config(inp, sets) if sets else None  # a typo in --set is an error here, not later
     except (ValueError, FileNotFoundError) as exc:
         print(f"sitl replay: {exc}", file=sys.stderr)
         return 2
@@ -554,7 +568,7 @@ def run(args: argparse.Namespace) -> int:
     if args.offline:
         from sitl.offline import run_offline
 
-        res = run_offline(inp, faults=plan)
+        res = run_offline(inp, cfg=cfg, faults=plan)
         exit_code = 0
     else:
         live = LiveStatus(inp) if args.live else None
@@ -570,7 +584,8 @@ def run(args: argparse.Namespace) -> int:
             host, port = "127.0.0.1", free_udp_port()
             rec_dir = Path(tempfile.mkdtemp(prefix="companion-rec-")) if not args.out else args.out / "record"
             rec_dir.mkdir(parents=True, exist_ok=True)
-            proc = spawn_service(port, rec_dir, args.service_arg, inp=inp)
+            extra = [*args.service_arg, *(a for text in sets for a in ("--set", text))]
+            proc = spawn_service(port, rec_dir, extra, inp=inp)
         try:
             res = asyncio.run(run_online(inp, host, port, speed=args.speed, live=live, faults=plan))
         except TimeoutError as exc:

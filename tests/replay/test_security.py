@@ -12,6 +12,7 @@ import asyncio
 import functools
 import hashlib
 import io
+import json
 import logging
 import math
 import os
@@ -346,6 +347,9 @@ class TestKeyNeverWritten:
 
     def test_not_in_log(self, run: Run) -> None:
         assert "gcs_signing" in run.log_text and "input_rejected" in run.log_text
+        # the start-up record of the non-default settings names the key file, never its content
+        start = next(json.loads(ln) for ln in run.log_text.splitlines() if '"config_not_default"' in ln)
+        assert start["security.gcs_signing_key_file"].endswith("gcs.key") and "link.gcs" in start
         text = run.log_text.encode()
         for n in self.needles():
             assert n not in text
