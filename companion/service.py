@@ -260,7 +260,9 @@ class Core:
         if path == "outage.gate_probability":
             self._gate_cache.clear()
         if path.startswith("filter.") or path == "outage.dop_threshold":
-            new = filter_config_from(self.cfg, self.fcfg)
+            # from the preset again (a key set back to 0 = preset returns to the preset's value), with the
+            # origin the core learned
+            new = filter_config_from(self.cfg).replace(origin_lat_rad=self.fcfg.origin_lat_rad)
             self.fcfg = new
             if self.filter is not None:
                 # assigning NavFilter.config validates it and keeps the state (noise tables rebuilt)
@@ -1009,7 +1011,7 @@ class Core:
         trial = Config(self.cfg.as_dict())
         trial.set(path, value, notify=False)
         try:
-            NavFilter._validate_config(filter_config_from(trial, self.fcfg))
+            NavFilter._validate_config(filter_config_from(trial).replace(origin_lat_rad=self.fcfg.origin_lat_rad))
         except ValueError as exc:
             return f"refused, the filter would be unsafe: {exc}"
         return ""

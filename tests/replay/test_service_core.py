@@ -287,6 +287,25 @@ class TestLiveTuning:
         b.run(1.0)
         assert b.vpe()[-1].reset_counter == 0
 
+    def test_back_to_zero_is_back_to_the_preset(self) -> None:
+        """NAV_ATT_OFTAU=120 then 0 (= preset): the offset's tau is 120 s, then the preset's 600 s again;
+        the 22-state filter keeps running through both."""
+        from estimator.filter import FilterConfig
+
+        b = Bench()
+        b.run(3.0)
+        f = b.core.filter
+        assert f is not None and f.x.shape == (22,)
+        gcs = mav2.MAVLink(None, srcSystem=255, srcComponent=190)
+        rx = mav2.MAVLink(None)
+        for value, want in ((120.0, 120.0), (0.0, FilterConfig().ahrs_offset_tau_s)):
+            msg = rx.parse_buffer(gcs.param_set_encode(1, 197, b"NAV_ATT_OFTAU", value, 9).pack(gcs))[0]
+            b.core.on_message(msg, b.host_us, "gcs")
+            assert b.core.filter is f and f.config.ahrs_offset_tau_s == want
+            assert math.isfinite(f.config.origin_lat_rad)  # the learned origin is kept
+            b.run(0.5)
+        assert f.x.shape == (22,) and b.vpe()[-1].reset_counter == 0
+
 
 class TestResetCounterAcrossStarts:
     """A restarted service starts from a different reset_counter than the previous run."""
