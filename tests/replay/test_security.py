@@ -558,3 +558,23 @@ def test_replay_memory_survives_a_restart(tmp_path: Path) -> None:
     damaged = asyncio.run(one_run(cfg(), frames, None))
     assert damaged["counters"]["signing_state_bad"] == 1 and damaged["tout"] == 2.5
     assert saved.read_bytes().startswith(b'{"version":1')  # rewritten whole at the next save
+
+
+def test_state_folder_auto_is_systemds_state_directory(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    """`auto` = $STATE_DIRECTORY (what StateDirectory=companion gives the unit); unset = not kept, said in the log."""
+    from tests.replay.test_service_peer import NullLog
+
+    key_file = tmp_path / "gcs.key"
+    key_file.write_text(PASSPHRASE + "\n")
+    key_file.chmod(0o600)
+    cfg = {"link.autopilot": "udpin:127.0.0.1:0", "link.gcs": "udpin:127.0.0.1:0", "recorder.enabled": False,
+           "security.gcs_signing_key_file": str(key_file)}
+    monkeypatch.setenv("STATE_DIRECTORY", str(tmp_path / "state"))
+    svc = Service(build_config(None, cfg), NullLog(), reset_counter_start=0)
+    assert svc._signing_state_path("gcs") == tmp_path / "state" / "signing-gcs.json"
+    monkeypatch.delenv("STATE_DIRECTORY")
+    buf = io.StringIO()
+    log = structlog.wrap_logger(structlog.PrintLogger(buf), processors=[structlog.processors.JSONRenderer()])
+    svc = Service(build_config(None, cfg), log, reset_counter_start=0)
+    assert svc._signing_state_path("gcs") is None
+    assert "signing_state_not_kept" in buf.getvalue()
