@@ -928,8 +928,15 @@ class Core:
             self.emit("autopilot", self.enc.timesync(0, ts1))
         if host_us >= self._next_stats_us:
             if self._next_stats_us:
+                est: dict[str, object] = {}
+                st = self.last_state
+                if st is not None:  # what the filter believes of its sensors (post-flight reading)
+                    ab = st.acc_bias_body_mps2 + (0.0 if self.fcfg.accel_scale else st.acc_awnb_body_mps2)
+                    est = {"acc_bias_mps2": [round(float(v), 4) for v in ab],
+                           "gyro_bias_dps": [round(math.degrees(float(v)), 4) for v in st.gyro_bias_body_radps],
+                           "att_offset_deg": [round(math.degrees(float(v)), 3) for v in st.att_offset_body_rad]}
                 self.log.info("stats", estimates=self.estimates_sent, health=self.health.value,
-                              reset_counter=self.reset_counter, **dict(self.counters))
+                              reset_counter=self.reset_counter, **est, **dict(self.counters))
             self._next_stats_us = host_us + 10_000_000
 
     def _diagnostics(self) -> None:

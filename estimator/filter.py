@@ -861,4 +861,5 @@ class NavFilter:
             mode=self.mode,
             reset_count=self.reset_count,
             extra={k: float(v) for k, v in self.counters().items()},
+            att_offset_body_rad=x[M.AHRS_O].copy() if self._n > M.N_STATE else np.zeros(3),
         )

@@ -156,3 +156,5 @@ class NavState:
     mode: Mode = Mode.NORMAL
     reset_count: int = 0
     extra: dict[str, float] = field(default_factory=dict)
+    # the attitude input's estimated offset o (y^q = q ⊗ exp(o)), body small angles; zeros without those states
+    att_offset_body_rad: FloatArray = field(default_factory=lambda: np.zeros(3))

@@ -307,6 +307,23 @@ class TestLiveTuning:
         assert f.x.shape == (22,) and b.vpe()[-1].reset_counter == 0
 
 
+class TestStatsLog:
+    def test_stats_carry_the_sensor_estimates(self) -> None:
+        """Every 10 s the stats event holds the filter's accelerometer/gyro bias and attitude-offset estimates
+        (what an engineer reads after a flight to see what the filter made of the IMU)."""
+        b = Bench()
+        b.run(25.0)
+        stats = [kw for _, ev, kw in b.log.events if ev == "stats"]
+        assert stats, "no stats event in 25 s"
+        last = stats[-1]
+        f = b.core.filter
+        assert f is not None
+        st = f.state()
+        assert len(last["acc_bias_mps2"]) == 3 and len(last["gyro_bias_dps"]) == 3
+        assert last["att_offset_deg"] == pytest.approx(np.degrees(st.att_offset_body_rad), abs=0.05)
+        assert all(math.isfinite(v) for k in ("acc_bias_mps2", "gyro_bias_dps", "att_offset_deg") for v in last[k])
+
+
 class TestResetCounterAcrossStarts:
     """A restarted service starts from a different reset_counter than the previous run."""
 
