@@ -1276,7 +1276,7 @@ class Service:
         self.log.info("signing_state_restored", link=name, path=str(path), streams=n, found=state is not None)
 
     def _save_signing(self) -> None:
-        """Write each link's signing state when it changed (1 Hz from the ticker, and at shutdown)."""
+        """Write each link's signing state when it changed (every SIGNING_SAVE_INTERVAL_S, and at shutdown)."""
         from companion.signing import save_state
 
         for name, sec in self.signing.items():
@@ -1340,13 +1340,13 @@ class Service:
 
     async def _ticker(self) -> None:
         started_s = time.monotonic()
-        next_save_s = started_s + 1.0
+        next_save_s = started_s + SIGNING_SAVE_INTERVAL_S
         while True:
             self.core.tick(time.monotonic_ns() // 1000)
             if self.notifier is not None:  # READY=1 once the links are open, then STATUS= on mode changes
                 self.notifier.on_service_tick(self, started_s, time.monotonic())
             if self.signing and time.monotonic() >= next_save_s:
-                next_save_s += 1.0
+                next_save_s += SIGNING_SAVE_INTERVAL_S
                 self._save_signing()
             await asyncio.sleep(0.05)
 
@@ -1446,6 +1446,11 @@ class Service:
 
     def stop(self) -> None:
         self.stop_event.set()
+
+
+# How often the signing state is written (with an fsync): often enough that an unclean stop loses little of
+# the replay memory, rarely enough for a flash disk (8 640 writes a day)
+SIGNING_SAVE_INTERVAL_S = 10.0
 
 
 def next_reset_counter(cfg: Config) -> int:
