@@ -9,11 +9,13 @@ rotated by a white small-angle error (and optionally by a constant offset, body 
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass
 
 import numpy as np
 
 from estimator import model as M
+from estimator.filter import NavFilter
 from estimator.quaternion import quat_exp, quat_multiply
 from estimator.types import AttitudeSample, GnssFix, ImuSample
 
@@ -101,3 +103,16 @@ def simulate(
         if k < n:
             x = M.propagate(x, f_true, w_true, dt, G_NED)
     return SimData(t_us, pos, vel, quat, imu, gnss, att, ab, wb)
+
+
+def fly(f: NavFilter, sim: SimData, after_step: Callable[[int], None] | None = None) -> None:
+    """Feed ``f`` the simulated streams in time order: at each step k the IMU sample that ends at it, then
+    the step's GNSS fix and attitude (when there are); ``after_step(k)`` after each step."""
+    for k in range(1, len(sim.t_us)):
+        f.predict(sim.imu[k - 1])
+        if k in sim.gnss:
+            f.update_gnss(sim.gnss[k])
+        if k in sim.att:
+            f.update_attitude(sim.att[k])
+        if after_step is not None:
+            after_step(k)

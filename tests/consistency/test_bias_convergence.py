@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from estimator.filter import FilterConfig, NavFilter
-from tests.consistency.simdata import simulate
+from tests.consistency.simdata import fly, simulate
 
 BIAS = (0.12, -0.08, 0.15)
 
@@ -32,15 +32,13 @@ class TestBiasConvergence:
         f = NavFilter(cfg)
         f.initialize(0, np.zeros(3), np.zeros(3), sim.quat[0])
         totals = []
-        for k in range(1, len(sim.t_us)):
-            f.predict(sim.imu[k - 1])
-            if k in sim.gnss:
-                f.update_gnss(sim.gnss[k])
-            if k in sim.att:
-                f.update_attitude(sim.att[k])
+
+        def sample(k: int) -> None:
             if k % 1000 == 0:  # every 10 s
                 s = f.state()
                 totals.append(s.acc_bias_body_mps2 + s.acc_awnb_body_mps2)
+
+        fly(f, sim, sample)
         s = f.state()
         total = s.acc_bias_body_mps2 + s.acc_awnb_body_mps2
         np.testing.assert_allclose(total, BIAS, atol=0.015)
@@ -58,12 +56,7 @@ class TestBiasConvergence:
         sim = simulate(12, 60.0, moving=False, acc_bias=BIAS)
         f = NavFilter(dataclasses.replace(FilterConfig(), accel_scale=True, init_awnb_sigma=0.02))
         f.initialize(0, np.zeros(3), np.zeros(3), sim.quat[0])
-        for k in range(1, len(sim.t_us)):
-            f.predict(sim.imu[k - 1])
-            if k in sim.gnss:
-                f.update_gnss(sim.gnss[k])
-            if k in sim.att:
-                f.update_attitude(sim.att[k])
+        fly(f, sim)
         s = f.state()
         # effective vertical correction: a~z * (1 + a_wz) - a_bz = a~z - (a_bz - a~z a_wz)
         acc_z = -9.80665 + BIAS[2]

@@ -18,7 +18,7 @@ from companion.service import filter_config_from
 from estimator import model as M
 from estimator.filter import FilterConfig, NavFilter
 from estimator.quaternion import quat_exp, quat_multiply
-from tests.consistency.simdata import simulate
+from tests.consistency.simdata import fly, simulate
 
 G_NED = np.array([0.0, 0.0, 9.80665])
 
@@ -67,12 +67,7 @@ class TestFilterLifeCycle:
         sim = simulate(5, 5.0)
         f = NavFilter(FilterConfig())
         f.initialize(0, sim.pos[0], sim.vel[0], sim.quat[0])
-        for k in range(1, len(sim.t_us)):
-            f.predict(sim.imu[k - 1])
-            if k in sim.gnss:
-                f.update_gnss(sim.gnss[k])
-            if k in sim.att:
-                f.update_attitude(sim.att[k])
+        fly(f, sim)
         x22, P22 = f.x, f.P
         f.config = FilterConfig().replace(ahrs_offset=False)
         assert f.x.shape == (19,) and f.P.shape == (19, 19)
@@ -99,12 +94,7 @@ class TestFilterLifeCycle:
         sim = simulate(2, 120.0, moving=True, att_offset_rad=(float(off[0]), float(off[1]), float(off[2])))
         f = NavFilter(FilterConfig().replace(augmented=augmented))
         f.initialize(0, sim.pos[0], sim.vel[0], sim.quat[0])
-        for k in range(1, len(sim.t_us)):
-            f.predict(sim.imu[k - 1])
-            if k in sim.gnss:
-                f.update_gnss(sim.gnss[k])
-            if k in sim.att:
-                f.update_attitude(sim.att[k])
+        fly(f, sim)
         est = f.x[M.AHRS_O]
         sig = np.sqrt(np.diag(f.P)[M.AHRS_O])
         err = np.abs(est - off)
