@@ -18,7 +18,7 @@ import math
 import os
 import struct
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -31,7 +31,7 @@ from companion.config import build_config
 from companion.recorder import Recorder
 from companion.service import Service, wait_until
 from companion.signing import signing_timestamp
-from tests.replay.test_service_peer import SPEED, Peer, fly, open_peer, wait_port
+from tests.replay.test_service_peer import SPEED, Gcs, Peer, fly, open_peer, wait_port
 
 pytestmark = [pytest.mark.e2e, pytest.mark.slow]
 
@@ -42,46 +42,14 @@ REAL32 = mav2.MAV_PARAM_TYPE_REAL32
 
 
 @dataclass
-class Station(asyncio.DatagramProtocol):
-    """A ground station on a real UDP socket; signs with ``key`` when given (pymavlink MAVLinkSigning)."""
-
-    sysid: int = 255
-    key: bytes | None = None
-    received: list[tuple[float, Any]] = field(default_factory=list)
+class Station(Gcs):
+    """A ground station that also checks the companion's signatures with the right key (unsigned frames are
+    let through, get_signed() False, so that the test sees them)."""
 
     def __post_init__(self) -> None:
-        self.mav = mav2.MAVLink(None, srcSystem=self.sysid, srcComponent=190)
-        if self.key is not None:
-            self.mav.signing.secret_key = self.key
-            self.mav.signing.link_id = 0
-            self.mav.signing.timestamp = signing_timestamp(time.time())
-            self.mav.signing.sign_outgoing = True
-        # the receiving side checks the companion's signatures with the right key; unsigned frames are
-        # let through (get_signed() False) so that the test sees them
-        self.rx = mav2.MAVLink(None)
-        self.rx.robust_parsing = True
+        super().__post_init__()
         self.rx.signing.secret_key = KEY
         self.rx.signing.allow_unsigned_callback = lambda _mav, _msg_id: True
-        self.transport: Any = None
-
-    def connection_made(self, transport: Any) -> None:
-        self.transport = transport
-
-    def error_received(self, exc: Exception) -> None:
-        pass
-
-    def datagram_received(self, data: bytes, addr: Any) -> None:
-        for m in self.rx.parse_buffer(data) or []:
-            self.received.append((time.monotonic(), m))
-
-    def send(self, msg: Any) -> bytes:
-        buf: bytes = msg.pack(self.mav)
-        self.mav.seq = (self.mav.seq + 1) % 256
-        self.transport.sendto(buf)
-        return buf
-
-    def of_type(self, kind: str, since: float = 0.0) -> list[Any]:
-        return [m for t, m in self.received if m.get_type() == kind and t >= since]
 
     def param(self, name: str, since: float) -> list[float]:
         return [m.param_value for m in self.of_type("PARAM_VALUE", since) if m.param_id == name]

@@ -4,50 +4,19 @@ from __future__ import annotations
 
 import asyncio
 import time
-from dataclasses import dataclass, field
-from typing import Any
+from dataclasses import dataclass
 
 import numpy as np
 import pytest
 from pymavlink.dialects.v20 import ardupilotmega as mav2
 
 from companion.config import KEYS, SCHEMA
-from tests.replay.test_service_peer import SPEED, T0_US, Peer, fly, open_peer, start_service, wait_port
+from tests.replay.test_service_peer import SPEED, T0_US, Gcs, Peer, fly, open_peer, start_service, wait_port
 
 pytestmark = [pytest.mark.e2e, pytest.mark.slow]
 
 N_PARAMS = sum(1 for k in SCHEMA if k.param)
 DEFAULT_DOP = float(KEYS["outage.dop_threshold"].default)  # whatever the schema ships
-
-
-@dataclass
-class Gcs(asyncio.DatagramProtocol):
-    """A ground station (255/190) on a real socket."""
-
-    received: list[tuple[float, Any]] = field(default_factory=list)
-
-    def __post_init__(self) -> None:
-        self.mav = mav2.MAVLink(None, srcSystem=255, srcComponent=190)
-        self.rx = mav2.MAVLink(None)
-        self.rx.robust_parsing = True
-        self.transport: Any = None
-
-    def connection_made(self, transport: Any) -> None:
-        self.transport = transport
-
-    def error_received(self, exc: Exception) -> None:
-        pass
-
-    def datagram_received(self, data: bytes, addr: Any) -> None:
-        for m in self.rx.parse_buffer(data) or []:
-            self.received.append((time.monotonic(), m))
-
-    def send(self, msg: Any) -> None:
-        self.transport.sendto(msg.pack(self.mav))
-        self.mav.seq = (self.mav.seq + 1) % 256
-
-    def of_type(self, kind: str, since: float = 0.0) -> list[Any]:
-        return [m for t, m in self.received if m.get_type() == kind and t >= since]
 
 
 @dataclass

@@ -19,6 +19,7 @@ from pymavlink.dialects.v20 import ardupilotmega as mav2
 
 from companion.config import build_config
 from companion.service import Service
+from companion.signing import signing_timestamp
 from estimator.geodesy import Origin, geodetic_from_ned
 
 G = 9.80665
@@ -263,3 +264,44 @@ async def fly(peer: Peer, duration_s: float, *, speed: float = 10.0, start_us: i
             t += 10_000
         await asyncio.sleep(0.002)
     return t
+
+
+@dataclass
+class Gcs(asyncio.DatagramProtocol):
+    """A ground station on a real UDP socket (sysid/190); signs what it sends with ``key`` when given
+    (pymavlink's MAVLinkSigning). ``received`` keeps (monotonic time, message) of what it is sent."""
+
+    sysid: int = 255
+    key: bytes | None = None
+    received: list[tuple[float, Any]] = field(default_factory=list)
+
+    def __post_init__(self) -> None:
+        self.mav = mav2.MAVLink(None, srcSystem=self.sysid, srcComponent=190)
+        if self.key is not None:
+            self.mav.signing.secret_key = self.key
+            self.mav.signing.link_id = 0
+            self.mav.signing.timestamp = signing_timestamp(time.time())
+            self.mav.signing.sign_outgoing = True
+        self.rx = mav2.MAVLink(None)
+        self.rx.robust_parsing = True
+        self.transport: Any = None
+
+    def connection_made(self, transport: Any) -> None:
+        self.transport = transport
+
+    def error_received(self, exc: Exception) -> None:
+        pass
+
+    def datagram_received(self, data: bytes, addr: Any) -> None:
+        for m in self.rx.parse_buffer(data) or []:
+            self.received.append((time.monotonic(), m))
+
+    def send(self, msg: Any) -> bytes:
+        """Pack, send and return the frame (tests replay it)."""
+        buf: bytes = msg.pack(self.mav)
+        self.mav.seq = (self.mav.seq + 1) % 256
+        self.transport.sendto(buf)
+        return buf
+
+    def of_type(self, kind: str, since: float = 0.0) -> list[Any]:
+        return [m for t, m in self.received if m.get_type() == kind and t >= since]
