@@ -255,14 +255,17 @@ class Core:
             recover_s=c["outage.recover_s"], jump_after_s=c["outage.jump_after_s"],
         )
 
+    def _filter_config_for(self, cfg: Config) -> FilterConfig:
+        """The filter configuration ``cfg`` gives, from the preset again (a key set back to 0 = preset
+        returns to the preset's value), with the origin this core has learned."""
+        return filter_config_from(cfg).replace(origin_lat_rad=self.fcfg.origin_lat_rad)
+
     def _config_changed(self, path: str) -> None:
         self.detector.cfg = self._outage_config()
         if path == "outage.gate_probability":
             self._gate_cache.clear()
         if path.startswith("filter.") or path == "outage.dop_threshold":
-            # from the preset again (a key set back to 0 = preset returns to the preset's value), with the
-            # origin the core learned
-            new = filter_config_from(self.cfg).replace(origin_lat_rad=self.fcfg.origin_lat_rad)
+            new = self._filter_config_for(self.cfg)
             self.fcfg = new
             if self.filter is not None:
                 # assigning NavFilter.config validates it and keeps the state (noise tables rebuilt)
@@ -1018,7 +1021,7 @@ class Core:
         trial = Config(self.cfg.as_dict())
         trial.set(path, value, notify=False)
         try:
-            NavFilter._validate_config(filter_config_from(trial).replace(origin_lat_rad=self.fcfg.origin_lat_rad))
+            NavFilter._validate_config(self._filter_config_for(trial))
         except ValueError as exc:
             return f"refused, the filter would be unsafe: {exc}"
         return ""
