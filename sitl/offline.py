@@ -11,6 +11,7 @@ online == offline).
 from __future__ import annotations
 
 from collections import deque
+from collections.abc import Iterable
 from typing import Any
 
 from companion.config import Config, build_config
@@ -41,11 +42,14 @@ class _QuietLog:
         return lambda *a, **k: None
 
 
-def offline_config(overrides: dict[str, Any] | None = None) -> Config:
-    """The service's default configuration, with the recorder off (nothing to record offline)."""
+def offline_config(overrides: dict[str, Any] | None = None, sets: Iterable[str] = ()) -> Config:
+    """The service's default configuration with the recorder off (nothing to record offline), then
+    ``overrides`` (e.g. a source's lever arm), then ``--set section.key=value`` texts, which win."""
+    sets = list(sets)
+    given = {text.partition("=")[0].strip() for text in sets}
     values: dict[str, Any] = {"recorder.enabled": False}
     values.update(overrides or {})
-    return build_config(overrides=values)
+    return build_config(overrides={k: v for k, v in values.items() if k not in given}, sets=sets)
 
 
 def run_offline(inp: ReplayInput, *, cfg: Config | None = None, log: Any = None, faults: Any = None) -> ReplayResult:

@@ -537,15 +537,6 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                              "spoof:25:50, reboot:30, linkdown:20:3; see sitl/faults.py")
 
 
-def _replay_config(inp: ReplayInput, sets: list[str]) -> Any:
-    """The offline service configuration: the source's settings (lever arm...), then the user's ``--set``."""
-    from companion.config import build_config
-
-    given = {text.partition("=")[0].strip() for text in sets}
-    base = {"recorder.enabled": False, **inp.service_settings()}
-    return build_config(overrides={k: v for k, v in base.items() if k not in given}, sets=sets)
-
-
 def run(args: argparse.Namespace) -> int:
     try:
         outages = [parse_outage(o) for o in args.outage]
@@ -558,7 +549,11 @@ def run(args: argparse.Namespace) -> int:
                              "drop --offline")
         inp = plan.apply_input(inp)
         sets = list(getattr(args, "set", []) or [])
-        cfg = _replay_config(inp, sets) if sets else None  # a typo in --set is an error here, not later
+        cfg = None
+        if sets:  # a typo in --set is an error here, before anything runs
+            from sitl.offline import offline_config
+
+            cfg = offline_config(inp.service_settings(), sets)
     except (ValueError, FileNotFoundError) as exc:
         print(f"sitl replay: {exc}", file=sys.stderr)
         return 2

@@ -11,6 +11,7 @@ import pytest
 
 from sitl import replay
 from sitl.bench_faults import scenario_text
+from sitl.offline import offline_config
 from sitl.replay_source import load_source
 
 pytestmark = [pytest.mark.e2e]
@@ -49,7 +50,9 @@ def test_source_settings_kept_and_overridable(source: Path) -> None:
     settings = inp.service_settings()
     assert settings, "the scenario gives the service its lever arm"
     key = next(iter(settings))
-    cfg = replay._replay_config(inp, ["filter.attitude_offset=off"])
+    cfg = offline_config(settings, ["filter.attitude_offset=off", f"{key}=0.0"])
+    assert cfg[key] == 0.0  # --set wins over the source's setting
+    cfg = offline_config(settings, ["filter.attitude_offset=off"])
     assert cfg[key] == settings[key] and cfg["filter.attitude_offset"] == "off"
     assert cfg["recorder.enabled"] is False
 
