@@ -217,7 +217,6 @@ class NavFilter:
         self._gyro_raw = np.zeros(3)
         self._Q_base = np.zeros((n, n))
         self._Q_base_att = np.zeros((n, n))
-        self._zeros_nn = np.zeros((n, n))
         self._q_att = 0.0
         self._jit_minus_att = 0.0
         self._Qn = np.zeros((M.N_NOISE, M.N_NOISE))
@@ -309,10 +308,7 @@ class NavFilter:
         x[:m], P[:m, :m] = self._x[:m], self._P[:m, :m]
         if n > m:
             P[M.AHRS_O, M.AHRS_O] = np.diag(self._offset_var(cfg))
-        self._x, self._P = x, P
-        self._Q_base = np.zeros((n, n))
-        self._Q_base_att = np.zeros((n, n))
-        self._zeros_nn = np.zeros((n, n))
+        self._x, self._P = x, P  # the noise tables follow at the next predict (the setter clears _q_dt)
 
     @property
     def initialized(self) -> bool:
@@ -542,7 +538,7 @@ class NavFilter:
                     )
 
                 q = x[M.QUAT]
-                jit = self._zeros_nn.copy()  # the norm-direction jitter only (the noise is in the points)
+                jit = np.zeros_like(P)  # the norm-direction jitter only (the noise is in the points)
                 jit[M.QUAT, M.QUAT] = (cfg.quat_jitter * q)[:, None] * q[None, :]
                 if self._n > M.N_STATE:  # the AHRS offset's Gauss-Markov noise, additive (it enters no other state)
                     jit[M.AHRS_O, M.AHRS_O] = self._Q_base[M.AHRS_O, M.AHRS_O]
