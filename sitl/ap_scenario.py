@@ -1,0 +1,161 @@
+"""Missions for the real-ArduPilot harness (``sitl ardupilot``): TOML files in ``sitl/scenarios/ardupilot``.
+
+A mission is a take-off and a list of steps; each step may set autopilot parameters (the simulator's
+GNSS faults: ``SIM_GPS1_ENABLE``, ``SIM_GPS1_JAM``, ``SIM_GPS1_GLTCH_*``, ``SIM_GPS1_VERR_*``, sensor
+biases, wind), send a position target, then wait (``for_s`` seconds of simulation time, or until the
+EKF says the vehicle arrived). Exactly one step opens the scored window (``window = "start"``) and a later
+one closes it (``window = "end"``)::
+
+    name = "ap-loss30"
+    takeoff_alt_m = 15.0
+    [params]                      # set at boot (a defaults file), both with and without the companion
+    SIM_WIND_SPD = 2.0
+    [companion]                   # `companion run --set` overrides for this mission
+    "filter.fuse_attitude" = false
+    [[steps]]
+    goto_ned_m = [40.0, 0.0, -15.0]
+    until = "arrived"
+    hold_s = 5.0
+    [[steps]]
+    set = { SIM_GPS1_ENABLE = 0 }
+    window = "start"
+    goto_ned_m = [40.0, 40.0, -15.0]
+    for_s = 30.0
+
+Unknown keys are errors (a typo must not silently change the mission).
+"""
+
+from __future__ import annotations
+
+import tomllib
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+AP_SCENARIO_DIR = Path(__file__).resolve().parent / "scenarios" / "ardupilot"
+
+
+class ApScenarioError(ValueError):
+    pass
+
+
+@dataclass(frozen=True)
+class Step:
+    set_params: dict[str, float] = field(default_factory=dict)
+    goto_ned_m: tuple[float, float, float] | None = None
+    for_s: float = 0.0
+    until_arrived: bool = False
+    hold_s: float = 0.0
+    window: str = ""  # "", "start" or "end"
+    note: str = ""
+
+
+@dataclass(frozen=True)
+class Limits:
+    """What the CI test asserts for this mission (the issue's "must" figures, kept beside the mission)."""
+
+    failsafe: bool = False  # True: the autopilot must fail safe (the forced-wrong-estimator mission)
+    rms_m: float | None = None
+    end_from_waypoint_m: float | None = None
+    return_jump_m: float | None = None
+    max_m: float | None = None
+    failsafe_before_error_m: float | None = None
+
+
+@dataclass(frozen=True)
+class ApScenario:
+    name: str
+    description: str
+    takeoff_alt_m: float
+    steps: tuple[Step, ...]
+    params: dict[str, float]
+    companion: dict[str, Any]
+    limits: Limits
+    sim_timeout_s: float
+    source: str
+
+
+def list_ap_scenarios() -> list[str]:
+    return sorted(p.stem for p in AP_SCENARIO_DIR.glob("*.toml"))
+
+
+def load_ap_scenario(name_or_path: str | Path) -> ApScenario:
+    p = Path(name_or_path)
+    if not p.suffix:
+        p = AP_SCENARIO_DIR / f"{name_or_path}.toml"
+    if not p.exists():
+        raise ApScenarioError(f"ArduPilot mission {str(name_or_path)!r} not found "
+                              f"(known: {', '.join(list_ap_scenarios())})")
+    try:
+        data = tomllib.loads(p.read_text())
+    except tomllib.TOMLDecodeError as exc:
+        raise ApScenarioError(f"{p}: {exc}") from exc
+    return parse_ap_scenario(data, str(p))
+
+
+def _keys(d: dict[str, Any], allowed: set[str], where: str) -> None:
+    bad = sorted(set(d) - allowed)
+    if bad:
+        raise ApScenarioError(f"{where}: unknown key(s) {', '.join(bad)} (allowed: {', '.join(sorted(allowed))})")
+
+
+def _num(v: Any, where: str) -> float:
+    if isinstance(v, bool) or not isinstance(v, int | float):
+        raise ApScenarioError(f"{where}: expected a number, got {v!r}")
+    return float(v)
+
+
+def _params(d: Any, where: str) -> dict[str, float]:
+    if not isinstance(d, dict):
+        raise ApScenarioError(f"{where}: expected a table of NAME = value")
+    out = {}
+    for k, v in d.items():
+        if not k.isupper() or len(k) > 16:
+            raise ApScenarioError(f"{where}: {k!r} is not an ArduPilot parameter name")
+        out[k] = _num(v, f"{where}.{k}")
+    return out
+
+
+def parse_ap_scenario(data: dict[str, Any], source: str = "<mission>") -> ApScenario:
+    _keys(data, {"name", "description", "takeoff_alt_m", "params", "companion", "steps", "limits",
+                 "sim_timeout_s"}, source)
+    steps: list[Step] = []
+    for i, raw in enumerate(data.get("steps", [])):
+        where = f"{source}: steps[{i}]"
+        if not isinstance(raw, dict):
+            raise ApScenarioError(f"{where}: expected a table")
+        _keys(raw, {"set", "goto_ned_m", "for_s", "until", "hold_s", "window", "note"}, where)
+        goto = raw.get("goto_ned_m")
+        if goto is not None:
+            if not isinstance(goto, list) or len(goto) != 3:
+                raise ApScenarioError(f"{where}.goto_ned_m: expected [north, east, down] in metres")
+            goto = tuple(_num(v, f"{where}.goto_ned_m") for v in goto)
+        until = raw.get("until", "")
+        if until not in ("", "arrived"):
+            raise ApScenarioError(f"{where}.until: expected \"arrived\", got {until!r}")
+        if until and goto is None:
+            raise ApScenarioError(f"{where}: until = \"arrived\" needs goto_ned_m")
+        window = raw.get("window", "")
+        if window not in ("", "start", "end"):
+            raise ApScenarioError(f"{where}.window: expected \"start\" or \"end\", got {window!r}")
+        steps.append(Step(set_params=_params(raw.get("set", {}), f"{where}.set"), goto_ned_m=goto,
+                          for_s=_num(raw.get("for_s", 0.0), f"{where}.for_s"), until_arrived=bool(until),
+                          hold_s=_num(raw.get("hold_s", 0.0), f"{where}.hold_s"), window=window,
+                          note=str(raw.get("note", ""))))
+    windows = [s.window for s in steps if s.window]
+    if windows != ["start", "end"]:
+        raise ApScenarioError(f"{source}: exactly one step with window = \"start\" and a later one with "
+                              f"window = \"end\" are needed, got {windows}")
+    lim = data.get("limits", {})
+    _keys(lim, {"failsafe", "rms_m", "end_from_waypoint_m", "return_jump_m", "max_m",
+                "failsafe_before_error_m"}, f"{source}: limits")
+    limits = Limits(failsafe=bool(lim.get("failsafe", False)),
+                    **{k: _num(v, f"{source}: limits.{k}") for k, v in lim.items() if k != "failsafe"})
+    comp = data.get("companion", {})
+    if not isinstance(comp, dict):
+        raise ApScenarioError(f"{source}: companion: expected a table of \"section.key\" = value")
+    return ApScenario(
+        name=str(data.get("name", Path(source).stem)), description=str(data.get("description", "")),
+        takeoff_alt_m=_num(data.get("takeoff_alt_m", 15.0), f"{source}: takeoff_alt_m"), steps=tuple(steps),
+        params=_params(data.get("params", {}), f"{source}: params"), companion=dict(comp), limits=limits,
+        sim_timeout_s=_num(data.get("sim_timeout_s", 400.0), f"{source}: sim_timeout_s"), source=source)
