@@ -629,7 +629,7 @@ def fly(sc: ApScenario, *, binary: Path, baseline: bool = False, speedup: float 
             procs.start_autopilot()
             if not baseline:
                 comp_sets = [f"{k}={_toml_value(v)}" for k, v in sc.companion.items()] + list(sets or [])
-                procs.start_companion(["recorder.enabled=false", *comp_sets], wd / "records")
+                procs.start_companion(comp_sets, wd / "records")
             pilot = Pilot(procs.gcs_port, live, procs, wall_limit)
             try:
                 pilot.fly(sc, with_companion=not baseline)
@@ -710,3 +710,44 @@ def run(args: argparse.Namespace) -> int:
             print(f"plot: {figure(out / f'{stem}.png', res.score, res.tracks)}")
     print(f"score: {out / f'{stem}.score.json'}")
     return 0 if res.score.completed else 1
+
+
+# ==================================================================== open-loop re-runs of a flown record
+def rerun_record(work: Path, sets: list[str]) -> Track:
+    """Feed the companion's record of a flight (every packet it received, at its receive times) into the
+    service's core with other settings; the estimates it would have sent, on the same clock as the log.
+
+    Open loop: the autopilot does not react to the new estimates, so this ranks estimator settings on
+    the data of a real closed-loop flight; only a new flight shows what the loop does with them.
+    """
+    from pymavlink import mavutil
+
+    from companion.service import Core
+    from sitl.offline import _QuietLog, offline_config
+
+    recs = sorted((work / "records").glob("companion-*.tlog"))
+    if not recs:
+        raise HarnessError(f"no companion record in {work / 'records'}")
+    out: list[tuple[float, float, float, float, float]] = []
+
+    def emit(dest: str, msg: Any) -> None:
+        if msg.get_type() == "VISION_POSITION_ESTIMATE":
+            c = msg.covariance
+            sig = math.sqrt(max(0.0, (c[0] + c[6] + c[11]) / 3.0)) if math.isfinite(c[0]) else math.nan
+            out.append((msg.usec * 1e-6, msg.x, msg.y, msg.z, sig))
+
+    core = Core(offline_config(sets=sets), _QuietLog(), emit)
+    for rec in recs:
+        mlog = mavutil.mavlink_connection(str(rec), dialect="ardupilotmega")
+        while True:
+            m = mlog.recv_msg()
+            if m is None:
+                break
+            if m.get_type() == "BAD_DATA" or (m.get_srcSystem(), m.get_srcComponent()) == (core.enc.sysid,
+                                                                                            core.enc.compid):
+                continue  # what the companion itself sent
+            host_us = int(getattr(m, "_timestamp", 0.0) * 1e6)
+            core.on_message(m, host_us, "autopilot")
+            core.tick(host_us)
+    a = np.array(out) if out else np.zeros((0, 5))
+    return Track(a[:, 0], a[:, 1:4], a[:, 4])
