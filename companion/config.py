@@ -145,9 +145,10 @@ SCHEMA: tuple[Key, ...] = (
     Key("inputs", "attitude_rate_hz", float, 25.0, "Hz", "attitude rate requested", 1, 400),
     Key("inputs", "gps_rate_hz", float, 10.0, "Hz", "GPS_RAW_INT rate requested (fixes are de-duplicated)",
         1, 50),
-    Key("inputs", "gps_delay_s", float, 0.0, "s",
-        "how much older than its time_usec a MAVLink GPS fix is (receiver lag; passed as the fix age)", 0, 1,
-        param="NAV_GPS_DELAY"),
+    Key("inputs", "gps_delay_s", float, 0.12, "s",
+        "how much older than its time_usec a MAVLink GPS fix is (receiver lag; passed as the fix age): "
+        "ArduPilot stamps GPS_RAW_INT with the time it received the fix, and itself takes a u-blox fix as "
+        "0.12 s old (measured on its SITL: 0.12 s); 0 = no correction", 0, 1, param="NAV_GPS_DELAY"),
     Key("inputs", "request_streams", bool, True, "", "ask the autopilot for the streams at start and when they stop"),
     Key("inputs", "imu_timeout_s", float, 0.5, "s", "IMU silence (host time) after which estimates stop",
         0.05, 10, param="NAV_IMU_TOUT"),
@@ -172,6 +173,10 @@ SCHEMA: tuple[Key, ...] = (
     # --- filter ------------------------------------------------------------------------------
     Key("filter", "preset", str, "default", "", "estimator configuration: default, paper or benchmark",
         choices=("default", "paper", "benchmark")),
+    Key("filter", "imu_class", str, "auto", "",
+        "the IMU's class, for the default preset's noise model: mti (an MTi-class unit, the paper's), "
+        "autopilot (a Pixhawk-class IMU whose gyro bias drifts: drift-rate states, faster bias random walk), "
+        "auto (autopilot when inputs.imu = mavlink, else mti)", choices=("auto", "mti", "autopilot")),
     Key("filter", "gnss_pos_h_noise_m", float, 0.0, "m",
         "GNSS horizontal position noise (1 sigma) when the receiver reports no h_acc; 0 = preset",
         0, 100, param="NAV_GPS_HNSE"),
@@ -206,6 +211,12 @@ SCHEMA: tuple[Key, ...] = (
         "1-sigma of the attitude input's slow roll/pitch offset; 0 = preset", 0, 0.5, param="NAV_ATT_OFSIG"),
     Key("filter", "attitude_offset_tau_s", float, 0.0, "s",
         "correlation time of the attitude input's offset; 0 = preset", 0, 1e6, param="NAV_ATT_OFTAU"),
+    Key("filter", "gyro_drift", str, "preset", "",
+        "estimate the drift rate of the gyro bias (3 states: a ramping bias is tracked and carried through an "
+        "outage; docs/estimator.md): preset (on in default, off in paper/benchmark), on, off",
+        choices=("preset", "on", "off")),
+    Key("filter", "gyro_drift_rw", float, 0.0, "rad/s^2/sqrt(Hz)",
+        "random walk of the gyro bias drift rate; 0 = preset", 0, 0.01, param="NAV_GYR_DRW"),
     Key("filter", "min_pos_sigma_m", float, 0.2, "m",
         "floor on the receiver's reported position accuracy (h_acc/v_acc) used as GNSS noise; an RTK "
         "1 cm is real, but the inertial model is not consistent to 1 cm, and the gate would fail on it",
@@ -214,9 +225,19 @@ SCHEMA: tuple[Key, ...] = (
         "floor on the receiver's reported speed accuracy (vel_acc) used as GNSS velocity noise", 0.001, 20,
         param="NAV_MIN_VSIG"),
     Key("filter", "fuse_attitude", bool, True, "", "fuse the autopilot's ATTITUDE(_QUATERNION) as y^q"),
+    Key("filter", "autopilot_attitude", str, "initialise", "",
+        "what the autopilot's ATTITUDE(_QUATERNION) is used for: initialise (the filter's start and resets "
+        "only: the autopilot's attitude is its EKF's output, not an independent sensor, and while the "
+        "autopilot fuses our estimate it is shaped by what we send: docs/estimator.md), independent (also "
+        "fused as y^q while the autopilot does not navigate on our estimate), always (fused as y^q; the "
+        "behaviour before the closed-loop flights). A direct MTi's attitude is always fused",
+        choices=("initialise", "independent", "always")),
+    Key("filter", "init_yaw_sigma_rad", float, 0.35, "rad",
+        "1-sigma of the heading the filter starts from (an autopilot's compass heading on the ground can be "
+        "10 deg off); 0 = preset (the attitude sigma)", 0, 3.2, param="NAV_INIT_YSIG"),
     Key("filter", "gps_velocity", str, "horizontal", "",
-        "GPS_RAW_INT velocity: horizontal (vel/cog fused; vertical = the filter's own prediction, i.e. no "
-        "information) or none (position only)", choices=("horizontal", "none")),
+        "GPS_RAW_INT velocity: horizontal (vel/cog fused; the vertical component, which GPS_RAW_INT does not "
+        "carry, is fused as unknown: no information) or none (position only)", choices=("horizontal", "none")),
     # --- outage detection --------------------------------------------------------------------
     # 16 and 0.9999999: measured on the real logs and the simulator (docs/accuracy.md); at DOP 5 the
     # service stopped fusing still-honest fixes seconds before a loss, and the tighter gate refused good

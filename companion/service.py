@@ -112,8 +112,11 @@ def _chi2_ppf(p: float, dof: int) -> float:
 def filter_config_from(cfg: Config, base: FilterConfig | None = None) -> FilterConfig:
     """The estimator configuration: the preset, with the service's non-zero overrides."""
     preset = cfg["filter.preset"]
+    imu_class = cfg["filter.imu_class"]
+    if imu_class == "auto":
+        imu_class = "autopilot" if cfg["inputs.imu"] == "mavlink" else "mti"
     fc = base or (FilterConfig.paper() if preset == "paper" else FilterConfig.benchmark() if preset == "benchmark"
-                  else FilterConfig())
+                  else FilterConfig.autopilot_imu() if imu_class == "autopilot" else FilterConfig())
     # The filter's own eq. (25) switch uses the detector's threshold with no hysteresis, so that the filter
     # is in its normal set exactly when the detector finds the DOP acceptable (the detector's recover_s is
     # the hysteresis); a fix is then gated with its normal covariance while GNSS recovers. The lever arm
@@ -135,6 +138,8 @@ def filter_config_from(cfg: Config, base: FilterConfig | None = None) -> FilterC
         ("filter.attitude_offset_tau_s", "ahrs_offset_tau_s"),
         ("filter.min_pos_sigma_m", "gnss_min_pos_sigma_m"),
         ("filter.min_vel_sigma_mps", "gnss_min_vel_sigma_mps"),
+        ("filter.init_yaw_sigma_rad", "init_yaw_sigma_rad"),
+        ("filter.gyro_drift_rw", "gyro_drift_rw"),
     ):
         v = float(cfg[key])
         if v > 0.0:
@@ -142,6 +147,9 @@ def filter_config_from(cfg: Config, base: FilterConfig | None = None) -> FilterC
     offset = cfg["filter.attitude_offset"]
     if offset != "preset":
         changes["ahrs_offset"] = offset == "on"
+    drift = cfg["filter.gyro_drift"]
+    if drift != "preset":
+        changes["gyro_drift"] = drift == "on"
     return fc.replace(**changes)
 
 
@@ -490,9 +498,21 @@ class Core:
             self.att_kind = kind
         if kind != self.att_kind:
             return
-        self._on_attitude(decode_attitude(msg))
+        self._on_attitude(decode_attitude(msg), from_autopilot=True)
 
-    def _on_attitude(self, att: AttitudeSample) -> None:
+    def attitude_shaped_by_us(self) -> bool:
+        """Whether the autopilot's attitude output depends on what we send: ArduPilot from our request of
+        the outage source set until the normal set is acknowledged again. EKF3 then fuses our position
+        and velocity, which pull its tilt toward what our estimate implies; fusing that tilt back as an
+        independent measurement closes a loop that let a drift feed itself (docs/estimator.md, "The
+        attitude input in the closed loop"). PX4 is not handled here yet (EKF2 fuses our estimate
+        beside GNSS all the time)."""
+        if self.ap_kind != "ardupilot" or self._ekf_want is None:
+            return False
+        normal = int(self.cfg["ekf_source.normal_set"])
+        return self._ekf_want != normal or self._ekf_acked != normal
+
+    def _on_attitude(self, att: AttitudeSample, from_autopilot: bool = False) -> None:
         if self.last_att is not None and att.t_us <= self.last_att.t_us:
             self.reject("attitude_duplicate" if att.t_us == self.last_att.t_us else "attitude_time_backwards")
             return
@@ -500,6 +520,11 @@ class Core:
         f = self.filter
         if f is None or not f.initialized or not self.cfg["filter.fuse_attitude"]:
             return
+        if from_autopilot:
+            use = self.cfg["filter.autopilot_attitude"]
+            if use == "initialise" or (use == "independent" and self.attitude_shaped_by_us()):
+                self.counters["attitude_init_only" if use == "initialise" else "attitude_not_independent"] += 1
+                return
         try:
             rep = f.update_attitude(att, gate_nis=self.gate(3))
         except FilterFault as exc:
@@ -606,11 +631,9 @@ class Core:
                 pos = pos - rot @ lever
             if vel is not None:
                 vel = vel - rot @ np.cross(st.gyro_body_radps, lever)
-        if vel is not None:
-            if self.cfg["filter.gps_velocity"] == "none":
-                vel = None
-            elif not math.isfinite(float(vel[2])):
-                vel = np.array([vel[0], vel[1], st.vel_ned_mps[2]])  # no vertical information
+        if vel is not None and self.cfg["filter.gps_velocity"] == "none":
+            vel = None
+        # a NaN vertical velocity stays NaN: the filter fuses it as unknown (no information)
         return dataclasses.replace(fix, pos_ned_m=pos, vel_ned_mps=vel)
 
     def _gate_outcome(self, reports: list[FusionReport]) -> tuple[bool, str]:
@@ -725,7 +748,9 @@ class Core:
             ffix = self._fix_for_filter(fix, f)
             assert ffix.pos_ned_m is not None
             pos = ffix.pos_ned_m
-            vel = st.vel_ned_mps if ffix.vel_ned_mps is None else ffix.vel_ned_mps
+            # a component the receiver does not give (GPS_RAW_INT's vertical velocity, NaN) keeps the filter's
+            vel = st.vel_ned_mps if ffix.vel_ned_mps is None else np.where(
+                np.isfinite(ffix.vel_ned_mps), ffix.vel_ned_mps, st.vel_ned_mps)
         else:
             pos, vel = st.pos_ned_m, st.vel_ned_mps
         q = st.q_ned_from_body_wxyz if self.last_att is None else self.last_att.q_ned_from_body_wxyz

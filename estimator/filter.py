@@ -18,7 +18,9 @@ from __future__ import annotations
 
 import dataclasses
 import math
+from collections import deque
 from dataclasses import dataclass
+from typing import cast
 
 import numpy as np
 
@@ -87,6 +89,11 @@ class FilterConfig:
     init_pos_sigma_m: float = 3.0
     init_vel_sigma_mps: float = 0.5
     init_att_sigma_rad: float = 5.0 * _DEG
+    # heading separately (not in the paper; NaN = init_att_sigma_rad): the start attitude of an autopilot on
+    # the ground has a compass heading that can be 10 deg off (ArduPilot SITL: 9-13 deg until its in-flight
+    # alignment). Starting with a heading sigma that small makes the first GNSS-observed heading correction
+    # leak into the z gyro bias (the only other way the filter can explain it): docs/estimator.md.
+    init_yaw_sigma_rad: float = math.nan
     init_acc_bias_sigma_mps2: float = 0.2
     init_awnb_sigma: float = 0.2  # m/s^2 (AWNB) or dimensionless (AS)
     init_gyro_bias_sigma_radps: float = 0.5 * _DEG
@@ -124,6 +131,13 @@ class FilterConfig:
     ahrs_offset_sigma_rp_rad: float = 0.5 * _DEG  # stationary 1-sigma of the roll/pitch offset
     ahrs_offset_sigma_yaw_rad: float = 1.0 * _DEG
     ahrs_offset_tau_s: float = 600.0  # correlation time (docs/estimator.md: measured choice)
+    # --- gyro bias drift states (product, not in the paper) ---
+    # omega_b' = d, d' = white noise of gyro_drift_rw: a bias that ramps (warm-up, ArduPilot SITL's
+    # SIM_DRIFT_SPEED of 0.05 deg/s per minute) is tracked without lag and extrapolated through an outage,
+    # instead of being chased by a large bias random walk that also soaks up heading corrections.
+    gyro_drift: bool = False
+    gyro_drift_rw: float = 2e-6  # rad/s^2/sqrt(s)
+    init_gyro_drift_sigma_radps2: float = 3e-5
 
     @classmethod
     def paper(cls) -> FilterConfig:
@@ -161,6 +175,16 @@ class FilterConfig:
             gap_rate_sigma_radps=0.0,
             ahrs_offset=False,
         )
+
+    @classmethod
+    def autopilot_imu(cls) -> FilterConfig:
+        """The product default for an autopilot's own IMU (Pixhawk class, read over MAVLink; not in the paper).
+
+        Its gyro bias moves far more than an MTi's (ArduPilot SITL ramps it at 0.05 deg/s per minute, as a
+        warming sensor does): the drift-rate states, and a bias random walk fast enough to follow what
+        they do not explain. Measured on ArduPilot's own firmware (docs/estimator.md, "The closed loop").
+        """
+        return cls(gyro_drift=True, gyro_bias_rw=3e-4)
 
     def replace(self, **changes: object) -> FilterConfig:
         """``dataclasses.replace`` spelled as a method."""
@@ -200,11 +224,30 @@ _EMPTY = np.zeros(0)
 _EMPTY2 = np.zeros((0, 0))
 
 
+def _init_att_cov(q: FloatArray, sigma_tilt_rad: float, sigma_yaw_rad: float) -> FloatArray:
+    """Quaternion covariance of a small attitude error with sigma_tilt about the NED north/east axes and
+    sigma_yaw about NED down: dq = 0.5 Ξ(q) dθ_body, dθ_body = C^T dθ_ned (Ξ Ξ^T = I - q q^T)."""
+    if not math.isfinite(sigma_yaw_rad) or sigma_yaw_rad == sigma_tilt_rad:
+        out: FloatArray = 0.25 * sigma_tilt_rad**2 * (np.eye(4) - np.outer(q, q))
+        return out
+    w, x, y, z = (float(v) for v in q)
+    xi = np.array([[-x, -y, -z], [w, -z, y], [z, w, -x], [-y, x, w]])  # q ⊗ [0, v] = Ξ(q) v
+    c = M.dcm_batch(q[None, :])[0]
+    s_body = c.T @ np.diag([sigma_tilt_rad**2, sigma_tilt_rad**2, sigma_yaw_rad**2]) @ c
+    out = 0.25 * xi @ s_body @ xi.T
+    return out
+
+
+_UNKNOWN_VEL_VAR = 1.0e4  # (100 m/s)^2: the variance of a velocity component the receiver does not give
+_DV_HIST_LEN = 1024  # IMU steps of velocity history kept for the GNSS velocity latency (2.5 s at 400 Hz)
+
+
 class NavFilter:
     """The navigation UKF. One instance per vehicle; not thread-safe; no clock, no I/O."""
 
     def __init__(self, config: FilterConfig | None = None) -> None:
         self._n = M.N_STATE
+        self._gd: slice | None = None
         self._q_dt = -1.0
         self._offset_phi = 1.0
         self.config = config if config is not None else FilterConfig()  # derived tables: the setter
@@ -215,6 +258,9 @@ class NavFilter:
         self._t_us = 0
         self._initialized = False
         self._gyro_raw = np.zeros(3)
+        # (t_us, cumulative predicted velocity change) of the last second: v(t) - v(t - latency) for a
+        # late GNSS velocity, from the prediction alone (see _dv_over)
+        self._dv_hist: deque[tuple[int, FloatArray]] = deque(maxlen=_DV_HIST_LEN)
         self._Q_base = np.zeros((n, n))
         self._Q_base_att = np.zeros((n, n))
         self._q_att = 0.0
@@ -242,10 +288,13 @@ class NavFilter:
     @config.setter
     def config(self, cfg: FilterConfig) -> None:
         self._validate_config(cfg)
-        n = M.N_STATE_AHRS_OFFSET if cfg.ahrs_offset else M.N_STATE
-        if hasattr(self, "_x") and n != self._n:  # the offset states switched on or off: keep the rest
-            self._resize(n, cfg)
+        n = M.N_STATE + (3 if cfg.ahrs_offset else 0) + (3 if cfg.gyro_drift else 0)
+        gd = slice(n - 3, n) if cfg.gyro_drift else None
+        old = cast("FilterConfig | None", getattr(self, "_cfg", None))
+        if old is not None and hasattr(self, "_x") and (n != self._n or cfg.ahrs_offset != old.ahrs_offset):
+            self._resize(n, old, cfg)  # optional states switched on or off: keep the rest
         self._n = n
+        self._gd = gd
         sp = SigmaPoints(n, cfg.ukf_alpha, cfg.ukf_beta, cfg.ukf_kappa)
         # augmented form: only noise terms with non-zero variance enter the sigma points (a zero
         # variance, e.g. the paper's literal a_w of eq. (11), would make the augmented P singular)
@@ -276,6 +325,8 @@ class NavFilter:
     @staticmethod
     def _validate_config(cfg: FilterConfig) -> None:
         """ValueError naming the first invalid field (the service validates a new config with it)."""
+        if not (math.isnan(cfg.init_yaw_sigma_rad) or cfg.init_yaw_sigma_rad > 0.0):
+            raise ValueError(f"init_yaw_sigma_rad must be positive or NaN, got {cfg.init_yaw_sigma_rad!r}")
         positive = [
             "acc_noise_density", "gyro_noise_density", "init_pos_sigma_m", "init_vel_sigma_mps",
             "init_att_sigma_rad", "init_acc_bias_sigma_mps2", "init_awnb_sigma",
@@ -301,13 +352,28 @@ class NavFilter:
         """Stationary variances of the AHRS offset states (roll, pitch, yaw axes of the body)."""
         return np.array([cfg.ahrs_offset_sigma_rp_rad**2] * 2 + [cfg.ahrs_offset_sigma_yaw_rad**2])
 
-    def _resize(self, n: int, cfg: FilterConfig) -> None:
-        """Add (at their stationary prior, uncorrelated) or drop the AHRS offset states."""
-        m = min(n, self._n)
+    def _resize(self, n: int, old: FilterConfig, cfg: FilterConfig) -> None:
+        """Add (at their prior, uncorrelated) or drop the optional states, keeping the others."""
+
+        def blocks(c: FilterConfig, size: int) -> dict[str, list[int]]:
+            b = {"base": list(range(M.N_STATE))}
+            if c.ahrs_offset:
+                b["offset"] = list(range(M.AHRS_O.start, M.AHRS_O.stop))
+            if c.gyro_drift:
+                b["drift"] = list(range(size - 3, size))
+            return b
+
+        ob, nb = blocks(old, self._n), blocks(cfg, n)
         x, P = np.zeros(n), np.zeros((n, n))
-        x[:m], P[:m, :m] = self._x[:m], self._P[:m, :m]
-        if n > m:
+        keep_new = [i for k in nb if k in ob for i in nb[k]]
+        keep_old = [i for k in nb if k in ob for i in ob[k]]
+        x[keep_new] = self._x[keep_old]
+        P[np.ix_(keep_new, keep_new)] = self._P[np.ix_(keep_old, keep_old)]
+        if "offset" in nb and "offset" not in ob:
             P[M.AHRS_O, M.AHRS_O] = np.diag(self._offset_var(cfg))
+        if "drift" in nb and "drift" not in ob:
+            d = nb["drift"]
+            P[d, d] = cfg.init_gyro_drift_sigma_radps2**2
         self._x, self._P = x, P  # the noise tables follow at the next predict (the setter clears _q_dt)
 
     @property
@@ -404,8 +470,10 @@ class NavFilter:
         x[M.QUAT] = q4 / qn * (1.0 if q4[0] >= 0.0 else -1.0)
         cfg = self.config
         d = np.zeros(n)
-        if n > M.N_STATE:
+        if cfg.ahrs_offset:
             d[M.AHRS_O] = self._offset_var(cfg)
+        if self._gd is not None:
+            d[self._gd] = cfg.init_gyro_drift_sigma_radps2**2
         d[M.POS] = cfg.init_pos_sigma_m**2
         d[M.VEL] = cfg.init_vel_sigma_mps**2
         d[M.ACC_B] = cfg.init_acc_bias_sigma_mps2**2
@@ -414,11 +482,12 @@ class NavFilter:
         P = np.diag(d)
         qv = x[M.QUAT]
         # small-angle attitude covariance in quaternion form: dq = 0.5 Ξ(q) dθ, Ξ Ξ^T = I - q q^T
-        P[M.QUAT, M.QUAT] = 0.25 * cfg.init_att_sigma_rad**2 * (np.eye(4) - np.outer(qv, qv)) + (
+        P[M.QUAT, M.QUAT] = _init_att_cov(qv, cfg.init_att_sigma_rad, cfg.init_yaw_sigma_rad) + (
             cfg.quat_norm_var * np.outer(qv, qv)
         )
         self._x, self._P = x, P
         self._t_us = int(t_us)
+        self._dv_hist.clear()
         self._initialized = True
         self._dop_mode = Mode.NORMAL
 
@@ -434,7 +503,7 @@ class NavFilter:
         n = self._n
         Q = np.zeros((n, n))
         i3 = np.eye(3)
-        if n > M.N_STATE:  # exact first-order Gauss-Markov discretisation of the AHRS offset
+        if cfg.ahrs_offset:  # exact first-order Gauss-Markov discretisation of the AHRS offset
             phi = math.exp(-dt / cfg.ahrs_offset_tau_s)
             self._offset_phi = phi
             Q[M.AHRS_O, M.AHRS_O] = np.diag(self._offset_var(cfg) * (1.0 - phi * phi))
@@ -447,6 +516,12 @@ class NavFilter:
         Q[M.ACC_B, M.ACC_B] = cfg.acc_bias_rw**2 * dt * i3  # eq. (9)
         Q[M.ACC_W, M.ACC_W] = cfg.awnb_rw**2 * dt * i3  # eq. (11) (+ the configured adaptation noise)
         Q[M.GYR_B, M.GYR_B] = cfg.gyro_bias_rw**2 * dt * i3  # eq. (20)
+        gd = self._gd
+        if gd is not None:  # integrated random walk of the drift rate (exact discretisation)
+            qd = cfg.gyro_drift_rw**2
+            Q[gd, gd] = qd * dt * i3
+            Q[M.GYR_B, gd] = Q[gd, M.GYR_B] = qd * dt**2 / 2.0 * i3
+            Q[M.GYR_B, M.GYR_B] += qd * dt**3 / 3.0 * i3
         self._Q_base = Q
         self._q_att = 0.25 * qg * dt
         self._jit_minus_att = cfg.quat_jitter - self._q_att
@@ -510,6 +585,7 @@ class NavFilter:
             Q[M.QUAT, M.QUAT] = self._quat_q(self._x[M.QUAT], self._q_att)
             self._P = self._P + Q
             self._t_us = int(imu.t_us)
+            self._dv_hist.clear()  # the velocity change across the gap is unknown
             self._gyro_raw = gyro
             return
         if abs(dt - self._q_dt) > 1e-9:
@@ -520,6 +596,7 @@ class NavFilter:
         if cfg.earth_rate or cfg.transport_rate:
             rate_corr, acc_corr = self._earth_terms(x)
         awnb, scale, grav = cfg.awnb, cfg.accel_scale, self._grav
+        gdc = self._gd
         try:
             if cfg.augmented:
 
@@ -535,13 +612,16 @@ class NavFilter:
                     return M.propagate(
                         X, acc, gyro, dt, grav, awnb=awnb, accel_scale=scale,
                         rate_corr_body_radps=rate_corr, acc_corr_ned_mps2=acc_corr, W=W, offset_phi=phi,
+                        gyro_drift=gdc,
                     )
 
                 q = x[M.QUAT]
                 jit = np.zeros_like(P)  # the norm-direction jitter only (the noise is in the points)
                 jit[M.QUAT, M.QUAT] = (cfg.quat_jitter * q)[:, None] * q[None, :]
-                if self._n > M.N_STATE:  # the AHRS offset's Gauss-Markov noise, additive (it enters no other state)
+                if cfg.ahrs_offset:  # the AHRS offset's Gauss-Markov noise, additive (it enters no other state)
                     jit[M.AHRS_O, M.AHRS_O] = self._Q_base[M.AHRS_O, M.AHRS_O]
+                if self._gd is not None:  # the drift rate's noise, additive as well
+                    jit[self._gd, self._gd] = self._Q_base[self._gd, self._gd]
                 x_new, P_new = predict_augmented(x, P, fa, self._Qn, self._sp_aug_pred, M.state_mean, None, jit)
             else:
 
@@ -551,6 +631,7 @@ class NavFilter:
                     return M.propagate(
                         X, acc, gyro, dt, grav, awnb=awnb, accel_scale=scale,
                         rate_corr_body_radps=rate_corr, acc_corr_ned_mps2=acc_corr, offset_phi=phi,
+                        gyro_drift=gdc,
                     )
 
                 x_new, P_new = predict_additive(x, P, f, self._additive_Q(x[M.QUAT]), self._sp, M.state_mean)
@@ -564,6 +645,8 @@ class NavFilter:
                 P_new = P_new + self._gap_Q(x_new[M.QUAT], dt - nom)
         elif nom == 0.0 or dt < 1.8 * nom:
             self._dt_nominal = dt if nom == 0.0 else 0.95 * nom + 0.05 * dt
+        cum = self._dv_hist[-1][1] if self._dv_hist else np.zeros(3)
+        self._dv_hist.append((int(imu.t_us), cum + (x_new[M.VEL] - x[M.VEL])))
         self._x, self._P = x_new, P_new
         self._t_us = int(imu.t_us)
         self._gyro_raw = gyro
@@ -681,9 +764,21 @@ class NavFilter:
         chans: tuple[str, str] = ("gnss_vel", "gnss_pos")
         t = int(fix.t_us)
         reason: dict[str, str] = {}
-        vel = None if fix.vel_ned_mps is None else _vec3(fix.vel_ned_mps)
+        vel_in = fix.vel_ned_mps
+        vz_unknown = False
+        if vel_in is not None:
+            try:
+                va = np.asarray(vel_in, dtype=np.float64).reshape(3)
+            except (TypeError, ValueError):
+                va = np.full(3, math.nan)
+            if np.isfinite(va[:2]).all() and not math.isfinite(float(va[2])):
+                # a receiver (or GPS_RAW_INT) without vertical velocity: fused as unknown (R_zz huge), so
+                # it carries no information; the value is the prediction's, only to keep the algebra finite
+                vz_unknown = True
+                vel_in = np.array([va[0], va[1], float(self._x[5])])
+        vel = None if vel_in is None else _vec3(vel_in)
         pos = None if fix.pos_ned_m is None else _vec3(fix.pos_ned_m)
-        bad = (fix.vel_ned_mps is not None and vel is None) or (fix.pos_ned_m is not None and pos is None)
+        bad = (vel_in is not None and vel is None) or (fix.pos_ned_m is not None and pos is None)
         if not self._initialized or bad:
             why = "not initialised" if not self._initialized else "non-finite"
             if bad:
@@ -713,15 +808,19 @@ class NavFilter:
             self.last_rejection = f"gnss: stale fix ({latency:.3f} s)"
         outage_set = c.dop_switching and mode is Mode.OUTAGE
         r_pos, r_vel = self._gnss_R(fix, outage_set)
+        if vz_unknown:
+            r_vel = r_vel.copy()
+            r_vel[2] = _UNKNOWN_VEL_VAR
         lat_s = latency if c.latency_compensation else 0.0
         gyro = self._gyro_raw
         lever = self._lever
         blocks = {"gnss_vel": r_vel, "gnss_pos": r_pos}
+        dv_lat = self._dv_over(lat_s) if lat_s > 0.0 else None
 
         def run(sel: list[str]) -> UpdateResult:
             def hx(X: FloatArray) -> FloatArray:
                 parts = [
-                    M.h_gnss_vel(X, lever, gyro) if ch == "gnss_vel" else M.h_gnss_pos(X, lever, lat_s)
+                    M.h_gnss_vel(X, lever, gyro, dv_lat) if ch == "gnss_vel" else M.h_gnss_pos(X, lever, lat_s)
                     for ch in sel
                 ]
                 return parts[0] if len(parts) == 1 else np.concatenate(parts, axis=1)
@@ -767,6 +866,35 @@ class NavFilter:
             else:
                 reports.append(self._empty_report(ch, t, reason[ch], mode))
         return reports
+
+    def _dv_over(self, latency_s: float) -> FloatArray | None:
+        """The predicted velocity change over the last ``latency_s``: v(t) - v(t - latency).
+
+        Not in the paper. A GNSS velocity that is ``latency_s`` old is compared with ``v - dv``
+        instead of ``v``: during an acceleration of 2 m/s^2 a 0.12 s old velocity is 0.24 m/s behind,
+        which the update would otherwise read as a tilt or an accelerometer bias (the error that the
+        closed-loop flights showed, docs/estimator.md "GNSS latency"). From the prediction increments
+        only, so the updates' own corrections are not counted as motion. None when the history does
+        not reach back that far (then uncompensated, as before).
+        """
+        h = self._dv_hist
+        if len(h) < 2:
+            return None
+        t_back = h[-1][0] - int(latency_s * 1e6)
+        if t_back < h[0][0]:
+            return None
+        # the newest entry at or before t_back, linearly interpolated to it
+        lo, hi = 0, len(h) - 1
+        while hi - lo > 1:
+            mid = (lo + hi) // 2
+            if h[mid][0] <= t_back:
+                lo = mid
+            else:
+                hi = mid
+        (t0, c0), (t1, c1) = h[lo], h[hi]
+        w = 0.0 if t1 == t0 else min(max((t_back - t0) / (t1 - t0), 0.0), 1.0)
+        out: FloatArray = h[-1][1] - (c0 + w * (c1 - c0))
+        return out
 
     def _pps_mean(self, res: UpdateResult, sel: list[str]) -> FloatArray:
         """Fig. 9 steps 4.6.1-4.6.4 on the joint [vel, pos] update (interpretation: docs/estimator.md).
@@ -823,7 +951,7 @@ class NavFilter:
         R = np.diag([c.att_sigma_rp_rad**2, c.att_sigma_rp_rad**2, c.att_sigma_yaw_rad**2])
 
         def hx(X: FloatArray) -> FloatArray:
-            return M.h_attitude(X, q)
+            return M.h_attitude(X, q, c.ahrs_offset)
 
         try:
             res = self._update(hx, np.zeros(3), R, "update attitude")
@@ -857,5 +985,6 @@ class NavFilter:
             mode=self.mode,
             reset_count=self.reset_count,
             extra={k: float(v) for k, v in self.counters().items()},
-            att_offset_body_rad=x[M.AHRS_O].copy() if self._n > M.N_STATE else np.zeros(3),
+            att_offset_body_rad=x[M.AHRS_O].copy() if self.config.ahrs_offset else np.zeros(3),
+            gyro_drift_body_radps2=x[self._gd].copy() if self._gd is not None else np.zeros(3),
         )

@@ -16,6 +16,8 @@ GYR_B  16:19     omega_b, gyro random-walk bias, body, rad/s (eqs. 17, 19-20)
 AHRS_O 19:22     optional (``FilterConfig.ahrs_offset``, not in the paper): the slowly varying offset
                  of the IMU's own attitude output, body-frame small angles, rad (first-order
                  Gauss-Markov); present only in a filter built with it (22 states)
+GYR_D  last 3    optional (``FilterConfig.gyro_drift``, not in the paper): the drift rate of the gyro
+                 bias, body, rad/s^2 (omega_b' = d, d a random walk); after AHRS_O when both are present
 ====== ========= ======================================================================
 
 Process noise rows of the augmented form (``NOISE_*``, 15 columns): accelerometer white noise
@@ -174,6 +176,7 @@ def propagate(
     acc_corr_ned_mps2: FloatArray | None = None,
     W: FloatArray | None = None,
     offset_phi: float = 1.0,
+    gyro_drift: slice | None = None,
 ) -> FloatArray:
     """Discrete process model of eq. (13) over one IMU step, every sigma point at once.
 
@@ -187,6 +190,7 @@ def propagate(
     - biases: eqs. (9), (11), (20): constant over the step, plus the noise increments ``W`` (augmented).
 
     ``W`` ``(N, 15)`` holds the process-noise rows of the augmented form (None: additive form).
+    ``gyro_drift``: the columns of the gyro bias drift rate d, if present: omega_b += d dt (not in the paper).
     With the AHRS-offset columns (``X`` ``(N, 22)``) they decay by ``offset_phi`` = e^(-dt/tau).
     The products are written as outer products times constant tensors (``_XI_BILIN``,
     ``_ROT_TRILIN``): about 35 numpy calls per step for the whole batch (the hot path).
@@ -234,6 +238,8 @@ def propagate(
         Z[GYR_B] += WT[NOISE_GYR_B]
     if offset_phi != 1.0 and Z.shape[0] > N_STATE:
         Z[AHRS_O] *= offset_phi  # first-order Gauss-Markov AHRS offset (not in the paper)
+    if gyro_drift is not None:
+        Z[GYR_B] += Z[gyro_drift] * dt_s  # the bias drifts at rate d (integrated random walk, not in the paper)
     out: FloatArray = Z.T
     return out
 
@@ -278,14 +284,21 @@ def h_gnss_pos(X: FloatArray, lever_body_m: FloatArray, latency_s: float) -> Flo
     return y
 
 
-def h_gnss_vel(X: FloatArray, lever_body_m: FloatArray, gyro_body_radps: FloatArray) -> FloatArray:
-    """Lau et al. eq. (22): antenna velocity ``v + C_b^n (omega × r)`` with omega = w~ - omega_b."""
+def h_gnss_vel(X: FloatArray, lever_body_m: FloatArray, gyro_body_radps: FloatArray,
+               dv_latency_ned_mps: FloatArray | None = None) -> FloatArray:
+    """Lau et al. eq. (22): antenna velocity ``v + C_b^n (omega × r)`` with omega = w~ - omega_b.
+
+    ``dv_latency_ned_mps``: for a late fix, the velocity change since its time (not in the paper;
+    ``NavFilter._dv_over``), subtracted as ``h_gnss_pos`` subtracts ``v * latency``.
+    """
     w = gyro_body_radps - X[:, GYR_B]
     out: FloatArray = X[:, VEL] + rotate_batch(X[:, QUAT], cross_batch(w, lever_body_m))
+    if dv_latency_ned_mps is not None:
+        out = out - dv_latency_ned_mps
     return out
 
 
-def h_attitude(X: FloatArray, q_meas_wxyz: FloatArray) -> FloatArray:
+def h_attitude(X: FloatArray, q_meas_wxyz: FloatArray, ahrs_offset: bool | None = None) -> FloatArray:
     """The y^q channel as a residual: rotation vector of ``conj(q_meas) ⊗ q`` (body frame, rad).
 
     The measurement value is then 0 (3 components instead of a 4-component quaternion whose norm
@@ -302,7 +315,7 @@ def h_attitude(X: FloatArray, q_meas_wxyz: FloatArray) -> FloatArray:
     ang = 2.0 * np.arctan2(s, np.abs(w))
     scale = np.where(s > 1e-12, ang / np.maximum(s, 1e-300), 2.0) * np.where(w < 0.0, -1.0, 1.0)
     out: FloatArray = d[:, 1:] * scale[:, None]
-    if X.shape[1] > N_STATE:
+    if X.shape[1] > N_STATE if ahrs_offset is None else ahrs_offset:
         out = out + X[:, AHRS_O]
     return out
 

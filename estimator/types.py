@@ -158,3 +158,5 @@ class NavState:
     extra: dict[str, float] = field(default_factory=dict)
     # the attitude input's estimated offset o (y^q = q ⊗ exp(o)), body small angles; zeros without those states
     att_offset_body_rad: FloatArray = field(default_factory=lambda: np.zeros(3))
+    # the gyro bias drift rate (FilterConfig.gyro_drift, not in the paper), body, rad/s^2; zeros without it
+    gyro_drift_body_radps2: FloatArray = field(default_factory=lambda: np.zeros(3))

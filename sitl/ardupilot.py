@@ -39,7 +39,7 @@ from typing import Any
 import numpy as np
 
 from companion.clitools import entry_point
-from sitl.ap_scenario import ApScenario, Step, list_ap_scenarios, load_ap_scenario
+from sitl.ap_scenario import ApScenario, Limits, Step, list_ap_scenarios, load_ap_scenario
 
 ROOT = Path(__file__).resolve().parents[1]
 BIN_NAME = "arducopter-heli"
@@ -470,6 +470,7 @@ class FlightScore:
     failsafe_text: str
     ekf3_error_at_failsafe_m: float
     healthy_max_error_m: float  # the largest EKF3 error while EKF3 said "horizontal position good"
+    ekf3_unhealthy_s: float  # time in the window EKF3 did not report a good horizontal position
     end_from_waypoint_m: float
     ekf3: TrackScore | None
     companion: TrackScore | None
@@ -512,6 +513,7 @@ def score_flight(sc: ApScenario, live: Live, tracks: dict[str, Track], *, baseli
     fs_text = next((e.text for e in live.events if e.kind == "failsafe"), "")
     err_fs = math.nan
     healthy_max = 0.0
+    unhealthy_s = 0.0
     if "ekf3" in tracks:
         err = horizontal_error(truth, tracks["ekf3"])
         t = tracks["ekf3"].t_s
@@ -524,15 +526,51 @@ def score_flight(sc: ApScenario, live: Live, tracks: dict[str, Track], *, baseli
             fv = np.array([f[1] for f in flags])
             k = np.searchsorted(ft, t, side="right") - 1
             cur = np.where(k >= 0, fv[np.clip(k, 0, None)], 0)
-            good = ((cur & EKF_POS_HORIZ_ABS) != 0) & ((cur & EKF_CONST_POS_MODE) == 0) & (t >= w0)
+            ok = ((cur & EKF_POS_HORIZ_ABS) != 0) & ((cur & EKF_CONST_POS_MODE) == 0)
+            good = ok & (t >= w0)
             if fs_t is not None:
                 good &= t < fs_t
             healthy_max = float(np.max(err[good])) if good.any() else 0.0
+            inw = (t >= w0) & (t <= w1)
+            if inw.sum() > 1:
+                dt = np.diff(t[inw], append=t[inw][-1])
+                unhealthy_s = float(np.sum(dt[~ok[inw]]))
     return FlightScore(scenario=sc.name, baseline=baseline, speedup=speedup, completed=live.completed,
                        abort_reason=live.abort_reason, window_s=[round(w0, 2), round(w1, 2)], failsafe_t_s=fs_t,
                        failsafe_text=fs_text, ekf3_error_at_failsafe_m=err_fs, healthy_max_error_m=healthy_max,
+                       ekf3_unhealthy_s=unhealthy_s,
                        end_from_waypoint_m=end_wp, ekf3=ekf, companion=comp,
                        events=[asdict(e) for e in live.events])
+
+
+def check_limits(s: FlightScore, lim: Limits) -> list[str]:
+    """The mission's "must" figures that this flight missed (empty: all met). The companion's own track is
+    judged where it exists (it is what the vehicle flew on), EKF3's otherwise (a baseline flight)."""
+    bad: list[str] = []
+    if not s.completed:
+        bad.append(f"mission not completed: {s.abort_reason}")
+    tr = s.companion if s.companion is not None else s.ekf3
+    if lim.failsafe:
+        if s.failsafe_t_s is None:
+            bad.append("the autopilot did not fail safe")
+        elif lim.failsafe_before_error_m is not None and not s.ekf3_error_at_failsafe_m <= lim.failsafe_before_error_m:
+            bad.append(f"failsafe at {s.ekf3_error_at_failsafe_m:.1f} m of error > {lim.failsafe_before_error_m:g} m")
+        if not s.healthy_max_error_m < 50.0:
+            bad.append(f"EKF3 reported a good position at {s.healthy_max_error_m:.1f} m of error")
+        return bad
+    if s.failsafe_t_s is not None:
+        bad.append(f"failsafe at {s.failsafe_t_s:.1f} s: {s.failsafe_text}")
+    if s.ekf3_unhealthy_s > 1.0:
+        bad.append(f"EKF3 without a good horizontal position for {s.ekf3_unhealthy_s:.1f} s of the window")
+    if tr is None:
+        return [*bad, "no track to score"]
+    for name, got, limit in (("RMS over the window", tr.rms_m, lim.rms_m), ("max over the window", tr.max_m, lim.max_m),
+                             ("jump at GNSS return", tr.return_jump_m, lim.return_jump_m),
+                             ("distance from the waypoint at window end", s.end_from_waypoint_m,
+                              lim.end_from_waypoint_m)):
+        if limit is not None and not got <= limit:
+            bad.append(f"{name} {got:.2f} m > {limit:g} m")
+    return bad
 
 
 def table(s: FlightScore) -> str:
@@ -552,7 +590,8 @@ def table(s: FlightScore) -> str:
                                                 f"into the window, EKF3 error {f(s.ekf3_error_at_failsafe_m)} m): "
                                                 f"{s.failsafe_text}")
     rows.append(f"vehicle {f(s.end_from_waypoint_m)} m from the waypoint at window end; failsafe: {fs}; "
-                f"largest EKF3 error while it reported a good horizontal position: {f(s.healthy_max_error_m)} m")
+                f"largest EKF3 error while it reported a good horizontal position: {f(s.healthy_max_error_m)} m; "
+                f"EKF3 without a good position for {s.ekf3_unhealthy_s:.1f} s of the window")
     if not s.completed:
         rows.append(f"mission NOT completed: {s.abort_reason}")
     return "\n".join(rows)
@@ -702,6 +741,8 @@ def run(args: argparse.Namespace) -> int:
         print(f"error: {exc}", file=sys.stderr)
         return 1
     text = table(res.score)
+    missed = check_limits(res.score, sc.limits)
+    text += "\n" + ("mission limits: all met" if not missed else "mission limits missed: " + "; ".join(missed))
     print(text)
     (out / f"{stem}.score.json").write_text(res.score.to_json())
     (out / f"{stem}.table.md").write_text(text + "\n")
@@ -750,4 +791,5 @@ def rerun_record(work: Path, sets: list[str]) -> Track:
             core.on_message(m, host_us, "autopilot")
             core.tick(host_us)
     a = np.array(out) if out else np.zeros((0, 5))
+    rerun_record.counters = dict(core.counters)  # type: ignore[attr-defined]
     return Track(a[:, 0], a[:, 1:4], a[:, 4])

@@ -56,17 +56,28 @@ class ReplayInput:
     gnss_input_ned_m: FloatArray = field(default_factory=lambda: np.zeros((0, 4)))  # t_us, n, e, d of GNSS sent
     gnss_truth: list[GnssGeodetic] = field(default_factory=list)  # a real log's GNSS before the cut
     lever_arm_body_m: tuple[float, float, float] | None = None  # GNSS antenna in body FRD, when known
+    # a simulated vehicle's IMU class and GNSS stamping lag (what its integrator would configure); None for a
+    # real log, which runs on the service's defaults
+    imu_class: str | None = None
+    gnss_latency_s: float | None = None
 
-    def service_settings(self) -> dict[str, float]:
-        """What an integrator would configure for this vehicle: the antenna lever arm, when known."""
-        if self.lever_arm_body_m is None:
-            return {}
-        x, y, z = self.lever_arm_body_m
-        return {"frames.lever_arm_x_m": x, "frames.lever_arm_y_m": y, "frames.lever_arm_z_m": z}
+    def service_settings(self) -> dict[str, float | str]:
+        """What an integrator would configure for this vehicle: the antenna lever arm, when known; for a
+        simulated one also its IMU class and how late its GPS_RAW_INT is stamped."""
+        out: dict[str, float | str] = {}
+        if self.lever_arm_body_m is not None:
+            x, y, z = self.lever_arm_body_m
+            out.update({"frames.lever_arm_x_m": x, "frames.lever_arm_y_m": y, "frames.lever_arm_z_m": z})
+        if self.imu_class is not None:
+            out["filter.imu_class"] = self.imu_class
+        if self.gnss_latency_s is not None:
+            out["inputs.gps_delay_s"] = self.gnss_latency_s
+        return out
 
     def service_args(self) -> list[str]:
         """:meth:`service_settings` as ``companion run --set`` arguments."""
-        return [a for k, v in self.service_settings().items() for a in ("--set", f"{k}={v!r}")]
+        return [a for k, v in self.service_settings().items()
+                for a in ("--set", f"{k}={v}" if isinstance(v, str) else f"{k}={v!r}")]
 
     @property
     def convention(self) -> Convention:
@@ -125,6 +136,8 @@ def from_scenario(name_or_path: str, *, seed: int = 1, autopilot: Autopilot = "a
         outages=[(int(a), int(b)) for a, b in flight.outages],
         gnss_input_ned_m=_gnss_as_ned(origin, list(flight.gnss), conv),
         lever_arm_body_m=tuple(float(v) for v in flight.lever_arm_body_m),  # type: ignore[arg-type]
+        imu_class="autopilot" if scenario.imu.cls == "autopilot" else "mti",
+        gnss_latency_s=float(scenario.gnss.latency_s),
     )
 
 

@@ -38,7 +38,8 @@ class Bench:
     """Peer <-> Core through packed bytes; host time = start + sensor time / speed."""
 
     def __init__(self, sets: list[str] | None = None, peer: Peer | None = None, speed: float = 1.0) -> None:
-        self.cfg = build_config(None, {"recorder.enabled": False}, sets or [])
+        # the peer stamps its fixes with their true time (test_service_peer.start_service): no GPS delay
+        self.cfg = build_config(None, {"recorder.enabled": False, "inputs.gps_delay_s": 0.0}, sets or [])
         self.log = NullLog()
         self.rx = mav2.MAVLink(None)
         self.rx.robust_parsing = True
@@ -289,13 +290,13 @@ class TestLiveTuning:
 
     def test_back_to_zero_is_back_to_the_preset(self) -> None:
         """NAV_ATT_OFTAU=120 then 0 (= preset): the offset's tau is 120 s, then the preset's 600 s again;
-        the 22-state filter keeps running through both."""
+        the 25-state filter (AHRS offset and gyro drift states) keeps running through both."""
         from estimator.filter import FilterConfig
 
         b = Bench()
         b.run(3.0)
         f = b.core.filter
-        assert f is not None and f.x.shape == (22,)
+        assert f is not None and f.x.shape == (25,)
         gcs = mav2.MAVLink(None, srcSystem=255, srcComponent=190)
         rx = mav2.MAVLink(None)
         for value, want in ((120.0, 120.0), (0.0, FilterConfig().ahrs_offset_tau_s)):
@@ -304,7 +305,7 @@ class TestLiveTuning:
             assert b.core.filter is f and f.config.ahrs_offset_tau_s == want
             assert math.isfinite(f.config.origin_lat_rad)  # the learned origin is kept
             b.run(0.5)
-        assert f.x.shape == (22,) and b.vpe()[-1].reset_counter == 0
+        assert f.x.shape == (25,) and b.vpe()[-1].reset_counter == 0
 
 
 class TestStatsLog:

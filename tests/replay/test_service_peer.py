@@ -223,7 +223,9 @@ async def start_service(
 ) -> tuple[Service, NullLog]:
     """The real service in-process on loopback ports chosen by the OS (udpin:127.0.0.1:0)."""
     extra = list(sets or [])
-    overrides: dict[str, object] = {"recorder.enabled": False}
+    # the peer stamps each GPS_RAW_INT with the true time of its fix (ArduPilot stamps its receive time,
+    # which the default inputs.gps_delay_s corrects): no delay to correct here
+    overrides: dict[str, object] = {"recorder.enabled": False, "inputs.gps_delay_s": 0.0}
     if not any(x.startswith("link.autopilot=") for x in extra):
         overrides["link.autopilot"] = "udpin:127.0.0.1:0"
     if gcs:

@@ -1,0 +1,71 @@
+"""The real-ArduPilot harness's own logic, without the binary: missions, ArduPilot's local frame, limits."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from estimator.geodesy import Origin, ned_from_geodetic
+from sitl.ap_scenario import ApScenarioError, Limits, list_ap_scenarios, load_ap_scenario, parse_ap_scenario
+from sitl.ardupilot import FlightScore, TrackScore, check_limits, ne_from_latlon
+
+STEPS = [{"goto_ned_m": [10.0, 0.0, -15.0], "until": "arrived"},
+         {"set": {"SIM_GPS1_ENABLE": 0}, "window": "start", "for_s": 30.0},
+         {"set": {"SIM_GPS1_ENABLE": 1}, "window": "end", "for_s": 10.0}]
+
+
+def test_shipped_missions_parse() -> None:
+    names = list_ap_scenarios()
+    assert {"ap-loss30", "ap-loss60", "ap-jam30", "ap-jam30-verr", "ap-bias30"} <= set(names)
+    for n in names:
+        sc = load_ap_scenario(n)
+        assert [s.window for s in sc.steps if s.window] == ["start", "end"]
+
+
+@pytest.mark.parametrize("bad, message", [
+    ({"steps": STEPS, "takeof_alt_m": 10}, "unknown key"),
+    ({"steps": [{**STEPS[0], "unitl": "arrived"}, *STEPS[1:]]}, "unknown key"),
+    ({"steps": STEPS[:2]}, "window"),
+    ({"steps": [{"until": "arrived"}, *STEPS[1:]]}, "needs goto_ned_m"),
+    ({"steps": [{"set": {"sim_gps1_enable": 0}, "window": "start"}, STEPS[2]]}, "not an ArduPilot parameter"),
+    ({"steps": STEPS, "limits": {"rms": 2}}, "unknown key"),
+])
+def test_a_typo_is_an_error(bad: dict, message: str) -> None:
+    with pytest.raises(ApScenarioError, match=message):
+        parse_ap_scenario(bad)
+
+
+def test_local_frame_is_ardupilots_flat_earth() -> None:
+    """The truth conversion is the one the companion uses in ArduPilot's convention (0.34 % off WGS84)."""
+    o = (-35.363261, 149.165230)
+    lat, lon = o[0] + 0.0009, o[1] + 0.0011
+    n, e = ne_from_latlon(o, lat, lon)
+    ned = ned_from_geodetic(Origin.from_deg(o[0], o[1], 584.0), math.radians(lat), math.radians(lon), 584.0,
+                            "ardupilot")
+    np.testing.assert_allclose([n, e], ned[:2], atol=1e-3)
+    assert abs(n - 100.19) < 0.01
+
+
+def _score(**kw: object) -> FlightScore:
+    t = TrackScore(rms_m=1.0, max_m=2.0, end_m=2.0, return_jump_m=0.5, return_max_m=1.0)
+    base = dict(scenario="x", baseline=False, speedup=5.0, completed=True, abort_reason="", window_s=[0.0, 30.0],
+                failsafe_t_s=None, failsafe_text="", ekf3_error_at_failsafe_m=math.nan, healthy_max_error_m=2.0,
+                ekf3_unhealthy_s=0.0, end_from_waypoint_m=1.5, ekf3=t, companion=t, events=[])
+    base.update(kw)
+    return FlightScore(**base)  # type: ignore[arg-type]
+
+
+def test_limits() -> None:
+    lim = Limits(rms_m=2.0, end_from_waypoint_m=3.0, return_jump_m=2.0)
+    assert check_limits(_score(), lim) == []
+    assert any("failsafe" in m for m in check_limits(_score(failsafe_t_s=40.0, failsafe_text="EKF"), lim))
+    assert any("RMS" in m for m in check_limits(
+        _score(companion=TrackScore(rms_m=2.5, max_m=3, end_m=3, return_jump_m=0.1, return_max_m=1)), lim))
+    assert any("good horizontal position" in m for m in check_limits(_score(ekf3_unhealthy_s=5.0), lim))
+    fs = Limits(failsafe=True, failsafe_before_error_m=20.0)
+    assert any("did not fail safe" in m for m in check_limits(_score(), fs))
+    assert check_limits(_score(failsafe_t_s=12.0, ekf3_error_at_failsafe_m=8.0), fs) == []
+    assert any("good position" in m for m in check_limits(_score(failsafe_t_s=12.0, ekf3_error_at_failsafe_m=8.0,
+                                                      healthy_max_error_m=60.0), fs))

@@ -1,0 +1,126 @@
+"""The estimator changes the closed-loop ArduPilot flights called for (docs/estimator.md, "The closed loop"):
+GNSS velocity latency, a vertical velocity the receiver does not give, the heading's own start sigma, and
+the gyro bias drift states. Each test is a case where the old behaviour gives a measurably wrong answer."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from estimator.filter import FilterConfig, NavFilter
+from estimator.types import FixType, GnssFix, ImuSample
+
+G = 9.80665
+DT_US = 10_000  # 100 Hz
+
+
+def _cfg(**kw: object) -> FilterConfig:
+    return FilterConfig().replace(gravity_mps2=G, ahrs_offset=False, **kw)
+
+
+def _fix(t_us: int, pos: np.ndarray | None, vel: np.ndarray | None, age_s: float = 0.0) -> GnssFix:
+    return GnssFix(t_us, pos, vel, FixType.FIX_3D, 0.8, 1.2, 0.3, 0.5, 0.1, 12, age_s=age_s)
+
+
+def _level() -> np.ndarray:
+    return np.array([1.0, 0.0, 0.0, 0.0])
+
+
+class TestVelocityLatency:
+    """A GNSS velocity that is 0.12 s old during a 2 m/s^2 acceleration is 0.24 m/s behind the vehicle."""
+
+    @staticmethod
+    def _innovation(latency_compensation: bool) -> float:
+        f = NavFilter(_cfg(latency_compensation=latency_compensation))
+        a = 2.0  # m/s^2 north, level: the accelerometer reads [a, 0, -g]
+        f.initialize(0, np.zeros(3), np.zeros(3), _level())
+        nus = []
+        for k in range(1, 301):
+            t = k * DT_US
+            f.predict(ImuSample(t, np.array([a, 0.0, -G]), np.zeros(3)))
+            if k % 20 == 0 and k >= 40:
+                t_fix = t - 120_000  # the fix describes the vehicle 0.12 s ago, stamped with its own time
+                tf = t_fix * 1e-6
+                reps = f.update_gnss(_fix(t_fix, np.array([0.5 * a * tf * tf, 0, 0]), np.array([a * tf, 0, 0])),
+                                     dry_run=True)
+                nus.append(float(reps[0].innovation[0]))
+        return float(np.mean(nus))
+
+    def test_compensated_velocity_innovation_is_near_zero(self) -> None:
+        """With the prediction's velocity change over the latency removed, the innovation is the noise only;
+        without it, it is -a * latency = -0.24 m/s, which the update would read as tilt or accelerometer bias."""
+        compensated, raw = self._innovation(True), self._innovation(False)
+        assert abs(raw + 0.24) < 0.03
+        assert abs(compensated) < 0.15 * abs(raw)
+
+
+class TestUnknownVerticalVelocity:
+    def test_nan_vertical_velocity_carries_no_information(self) -> None:
+        """GPS_RAW_INT has no vertical velocity: a NaN vz must leave the vertical velocity variance as it was
+        (it used to be filled with the filter's own prediction and fused with the horizontal noise)."""
+        f = NavFilter(_cfg())
+        f.initialize(0, np.zeros(3), np.zeros(3), _level())
+        for k in range(1, 11):
+            f.predict(ImuSample(k * DT_US, np.array([0.0, 0.0, -G]), np.zeros(3)))
+        p_before = f.P.copy()
+        reps = f.update_gnss(_fix(10 * DT_US, None, np.array([0.0, 0.0, math.nan])))
+        assert reps[0].fused
+        p_after = f.P
+        assert p_after[5, 5] > 0.999 * p_before[5, 5]  # vertical velocity: no information
+        assert p_after[3, 3] < 0.5 * p_before[3, 3]  # horizontal velocity: fused
+
+
+class TestHeadingSigma:
+    def test_start_heading_sigma_is_its_own(self) -> None:
+        """init_yaw_sigma_rad sets the heading's start sigma (about NED down), the tilt keeps init_att_sigma."""
+        q = np.array([math.cos(0.4), 0.0, 0.0, math.sin(0.4)])  # heading 46 deg
+        for yaw_sigma in (math.nan, 0.35):
+            f = NavFilter(_cfg(init_yaw_sigma_rad=yaw_sigma))
+            f.initialize(0, np.zeros(3), np.zeros(3), q)
+            att = f.state().att_cov_rad2
+            tilt = f.config.init_att_sigma_rad
+            want_yaw = tilt if math.isnan(yaw_sigma) else yaw_sigma
+            np.testing.assert_allclose(np.sqrt(np.diag(att)), [tilt, tilt, want_yaw], rtol=1e-3)
+
+
+class TestGyroDrift:
+    """A gyro bias ramping at ArduPilot SITL's SIM_DRIFT_SPEED (0.05 deg/s per minute) on a level, static
+    vehicle: 120 s with GNSS, then 30 s without. The drift states carry the ramp through the gap."""
+
+    RAMP_RADPS2 = math.radians(0.05 / 60.0)
+
+    def _tilt_error_after_gap_deg(self, drift: bool) -> float:
+        f = NavFilter(_cfg(gyro_drift=drift))
+        f.initialize(0, np.zeros(3), np.zeros(3), _level())
+        rng = np.random.default_rng(3)
+        for k in range(1, 15_001):
+            t = k * DT_US
+            b = self.RAMP_RADPS2 * t * 1e-6
+            f.predict(ImuSample(t, np.array([0.0, 0.0, -G]) + rng.normal(0, 0.01, 3),
+                                np.array([b, b, 0.0]) + rng.normal(0, 1e-4, 3)))
+            if k % 10 == 0 and t <= 120_000_000:
+                f.update_gnss(_fix(t, rng.normal(0, 0.3, 3), rng.normal(0, 0.05, 3)))
+        q = f.state().q_ned_from_body_wxyz
+        return math.degrees(2.0 * math.hypot(q[1], q[2]))
+
+    def test_drift_states_hold_the_tilt_through_a_gap(self) -> None:
+        with_drift = self._tilt_error_after_gap_deg(True)
+        without = self._tilt_error_after_gap_deg(False)
+        print(f"tilt error after the gap: {with_drift:.3f} deg with drift states, {without:.3f} deg without")
+        assert with_drift < 0.2
+        assert without > 2.0 * with_drift
+
+    def test_states_added_and_dropped_live(self) -> None:
+        """Switching the drift states on and off keeps every other state and its covariance."""
+        f = NavFilter(_cfg())
+        f.initialize(0, np.array([1.0, 2.0, 3.0]), np.zeros(3), _level())
+        x19, p19 = f.x.copy(), f.P.copy()
+        f.config = f.config.replace(gyro_drift=True)
+        assert f.x.shape == (22,)
+        np.testing.assert_array_equal(f.x[:19], x19)
+        np.testing.assert_array_equal(f.P[:19, :19], p19)
+        assert f.P[20, 20] == f.config.init_gyro_drift_sigma_radps2**2
+        f.config = f.config.replace(gyro_drift=False, ahrs_offset=True)
+        assert f.x.shape == (22,)
+        np.testing.assert_array_equal(f.x[:19], x19)
