@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import math
+from typing import Any
 
 import numpy as np
 import pytest
@@ -11,7 +12,7 @@ from estimator.geodesy import Origin, ned_from_geodetic
 from sitl.ap_scenario import ApScenarioError, Limits, list_ap_scenarios, load_ap_scenario, parse_ap_scenario
 from sitl.ardupilot import FlightScore, TrackScore, check_limits, ne_from_latlon
 
-STEPS = [{"goto_ned_m": [10.0, 0.0, -15.0], "until": "arrived"},
+STEPS: list[dict[str, Any]] = [{"goto_ned_m": [10.0, 0.0, -15.0], "until": "arrived"},
          {"set": {"SIM_GPS1_ENABLE": 0}, "window": "start", "for_s": 30.0},
          {"set": {"SIM_GPS1_ENABLE": 1}, "window": "end", "for_s": 10.0}]
 
@@ -32,7 +33,7 @@ def test_shipped_missions_parse() -> None:
     ({"steps": [{"set": {"sim_gps1_enable": 0}, "window": "start"}, STEPS[2]]}, "not an ArduPilot parameter"),
     ({"steps": STEPS, "limits": {"rms": 2}}, "unknown key"),
 ])
-def test_a_typo_is_an_error(bad: dict, message: str) -> None:
+def test_a_typo_is_an_error(bad: dict[str, Any], message: str) -> None:
     with pytest.raises(ApScenarioError, match=message):
         parse_ap_scenario(bad)
 
