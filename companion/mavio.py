@@ -3,7 +3,8 @@
 Sans-I/O: functions take pymavlink message objects (parsed by a ``MAVLink`` object fed with bytes)
 and return frozen samples in SI units, or raise :class:`DecodeError` with the reason a message is
 rejected (NaN, out of range, unknown instance). The :class:`Encoder` packs outgoing messages with
-the companion's identity and advances the sequence number itself (``pack`` does not).
+the companion's identity and advances the sequence number itself (``pack`` does not), one sequence
+per link, so that each receiver sees a gap-free sequence from us (issue 17).
 
 Units at this edge (protocols.md 1.3): HIGHRES_IMU is SI; SCALED_IMU/2/3 are mG and mrad/s; ArduPilot
 scales RAW_IMU exactly like SCALED_IMU (mG, mrad/s), which is what we assume for RAW_IMU. GPS_RAW_INT
@@ -233,12 +234,44 @@ def state_is_finite(state: NavState) -> bool:
     )
 
 
+def crc_extra(msg_id: int) -> int | None:
+    """The CRC_EXTRA byte of a message id of our dialect, None when unknown."""
+    t = mav2.mavlink_map.get(msg_id)
+    return None if t is None else int(t.crc_extra)
+
+
+def with_seq(frame: bytes, seq: int) -> bytes | None:
+    """One whole MAVLink 1 or 2 frame with its sequence number set to ``seq`` and the CRC recomputed; a
+    signature is dropped (it covered the old number: a link that signs signs the result again). None for
+    what is not one whole frame of a known message."""
+    v2 = frame[:1] == bytes([mav2.PROTOCOL_MARKER_V2])
+    hdr = 10 if v2 else 6
+    if len(frame) < hdr + 2 or frame[0] not in (mav2.PROTOCOL_MARKER_V1, mav2.PROTOCOL_MARKER_V2):
+        return None
+    plen = frame[1]
+    signed = v2 and bool(frame[2] & mav2.MAVLINK_IFLAG_SIGNED)
+    msg_id = frame[7] | (frame[8] << 8) | (frame[9] << 16) if v2 else frame[5]
+    extra = crc_extra(msg_id)
+    if len(frame) != hdr + plen + 2 + (13 if signed else 0) or extra is None:
+        return None
+    seq_at = 4 if v2 else 2
+    out = bytearray(frame[: hdr + plen])
+    out[seq_at] = seq % 256
+    if signed:
+        out[2] &= ~mav2.MAVLINK_IFLAG_SIGNED & 0xFF
+    crc = mav2.x25crc(out[1:])
+    crc.accumulate(bytes([extra]))
+    out += crc.crc.to_bytes(2, "little")
+    return bytes(out)
+
+
 class Encoder:
-    """Packs messages as the companion component; one sequence counter for all links."""
+    """Packs messages as the companion component, with one sequence counter per link."""
 
     def __init__(self, sysid: int, compid: int) -> None:
         self.mav = mav2.MAVLink(None, srcSystem=sysid, srcComponent=compid)
         self.mav.robust_parsing = True
+        self._seq: dict[str, int] = {}
 
     @property
     def sysid(self) -> int:
@@ -252,9 +285,14 @@ class Encoder:
     def compid(self) -> int:
         return int(self.mav.srcComponent)
 
-    def pack(self, msg: Any) -> bytes:
+    def pack(self, msg: Any, link: str = "") -> bytes:
+        """``msg`` packed with ``link``'s next sequence number. A receiver counts lost packets per sender from
+        the gaps in its sequence, so a message sent on one link only must not advance the other's (a 30 Hz
+        estimate stream to the autopilot would show as 20 % loss on the GCS link)."""
+        seq = self._seq.get(link, 0)
+        self.mav.seq = seq
         buf: bytes = msg.pack(self.mav)
-        self.mav.seq = (self.mav.seq + 1) % 256  # pack() does not advance it (protocols.md 1.7)
+        self._seq[link] = (seq + 1) % 256  # pack() does not advance it (protocols.md 1.7)
         return buf
 
     # -- builders (return the message object; pack with .pack) ------------------------------
@@ -305,6 +343,10 @@ class Encoder:
 
     def command_ack(self, command: int, result: int, target_sys: int, target_comp: int) -> Any:
         return self.mav.command_ack_encode(command, result, 0, 0, target_sys, target_comp)
+
+    def ftp(self, target_sys: int, target_comp: int, payload: bytes) -> Any:
+        """FILE_TRANSFER_PROTOCOL with a 251-byte payload (companion.ftp)."""
+        return self.mav.file_transfer_protocol_encode(0, target_sys, target_comp, list(payload))
 
     def estimate(self, state: NavState, reset_counter: int, out: Outputs, quality: int = 100) -> list[Any]:
         """VISION_POSITION_ESTIMATE / VISION_SPEED_ESTIMATE / ODOMETRY for one state (usec = state.t_us)."""

@@ -45,6 +45,8 @@ from pathlib import Path
 
 from pymavlink.dialects.v20 import ardupilotmega as mav2
 
+from companion.mavio import crc_extra as _crc_extra
+
 SIGNING_EPOCH_UNIX_S = 1_420_070_400  # 2015-01-01T00:00:00Z
 SIGNATURE_LEN = 13
 IFLAG_SIGNED = 0x01
@@ -122,11 +124,6 @@ def passphrase_to_key(passphrase: str) -> bytes:
 def signing_timestamp(unix_s: float) -> int:
     """MAVLink signing time: 10 us units since 2015-01-01 00:00:00 UTC (0 for an unset clock)."""
     return max(0, int((unix_s - SIGNING_EPOCH_UNIX_S) * 100_000))
-
-
-def _crc_extra(msg_id: int) -> int | None:
-    t = mav2.mavlink_map.get(msg_id)
-    return None if t is None else int(t.crc_extra)
 
 
 class LinkSigning:
