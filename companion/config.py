@@ -120,6 +120,16 @@ SCHEMA: tuple[Key, ...] = (
     Key("link", "autopilot", str, "udpin:0.0.0.0:14550", "",
         "autopilot link: udpin:ADDR:PORT, udpout:ADDR:PORT, tcp:ADDR:PORT, tcpin:ADDR:PORT or DEVICE[:BAUD]"),
     Key("link", "gcs", str, "", "", "optional ground-station link (same forms); empty = none"),
+    # The service's own high-rate inputs are cut to what a GCS display needs: the HUD's ATTITUDE at 4 Hz
+    # (ArduPilot's SR_EXTRA1 default on a radio port), one IMU reading a second for a status page; the rest
+    # (HEARTBEAT, SYS_STATUS, GPS_RAW_INT, GLOBAL_POSITION_INT, STATUSTEXT, PARAM_*, COMMAND_*, MISSION_*...)
+    # passes at the autopilot's own rate. About 1 kB/s with a 100 Hz IMU stream (`sitl bench service`).
+    Key("link", "gcs_forward_hz", str,
+        "HIGHRES_IMU=1, SCALED_IMU=1, SCALED_IMU2=1, SCALED_IMU3=1, RAW_IMU=1, ATTITUDE_QUATERNION=1, ATTITUDE=4, "
+        "SYSTEM_TIME=1", "",
+        "what of the autopilot's traffic goes on to the GCS link: MESSAGE=HZ, comma-separated, the highest "
+        "rate per sender (0 = not forwarded, * = every type not listed); types not listed pass at their own "
+        "rate; empty = everything. Messages addressed to the companion itself are never forwarded"),
     Key("link", "reconnect_min_s", float, 0.5, "s", "first reconnect delay after a link drops", 0.05, 60),
     Key("link", "reconnect_max_s", float, 8.0, "s", "longest reconnect delay (exponential backoff)", 0.1, 600),
     Key("link", "queue_size", int, 2048, "messages", "bounded input queue; when full the oldest is dropped",
@@ -420,6 +430,12 @@ def _cross_check(cfg: Config) -> None:
         )
     if not str(cfg["link.autopilot"]).strip():
         raise ConfigError("link.autopilot = '': expected a link URL")
+    from companion.gcsfilter import parse_forward_hz
+
+    try:
+        parse_forward_hz(str(cfg["link.gcs_forward_hz"]))
+    except ValueError as exc:
+        raise ConfigError(f"link.gcs_forward_hz = {cfg['link.gcs_forward_hz']!r}: {exc}") from None
     from companion.links import LinkError, parse_url
 
     for key in ("link.autopilot", "link.gcs"):

@@ -1135,6 +1135,10 @@ class Service:
             p = mav2.MAVLink(None, srcSystem=0, srcComponent=0)
             p.robust_parsing = True
             self._parsers[name] = p
+        from companion.gcsfilter import GcsForward, parse_forward_hz
+
+        # what of the autopilot's traffic the GCS link is sent (issue 17, companion/gcsfilter.py)
+        self.gcs_forward = GcsForward(parse_forward_hz(str(cfg["link.gcs_forward_hz"])), self.core.counters)
         self.signing: dict[str, Any] = {}  # link name -> companion.signing.LinkSigning (docs/security.md)
         self._signing_saved: dict[str, Any] = {}  # the state last written per link
         self._setup_security()
@@ -1179,13 +1183,14 @@ class Service:
                 self.rx_messages += 1
                 if rec is not None:
                     rec.write(m.get_msgbuf())
-                self._route(name, m)
+                self._route(name, m, host_us)
                 self.queue.put((name, m, host_us))
 
         return rx
 
-    def _route(self, origin: str, m: Any) -> None:
-        """Forward raw between GCS and autopilot (never back to its origin); not what is only for us."""
+    def _route(self, origin: str, m: Any, host_us: int) -> None:
+        """Forward raw between GCS and autopilot (never back to its origin); not what is only for us; to the
+        GCS only what ``link.gcs_forward_hz`` lets through (companion.gcsfilter)."""
         other = "gcs" if origin == "autopilot" else "autopilot"
         target = self.links.get(other)
         if target is None:
@@ -1194,22 +1199,25 @@ class Service:
             mine, bcast = self.core.addressed_to_us(m)
             if mine and not bcast:
                 return
-        self._send(target, m.get_msgbuf())
+            self._send(target, m.get_msgbuf())
+            return
+        enc = self.core.enc
+        buf = self.gcs_forward.frame(m, host_us, (enc.sysid, enc.compid))
+        if buf is not None:
+            self._send(target, buf)
 
     def _emit(self, dest: str, msg: Any) -> None:
-        buf = self.core.enc.pack(msg)
         if self._rx_host_us and msg.get_msgId() == mav2.MAVLINK_MSG_ID_VISION_POSITION_ESTIMATE:
             # input-to-output latency inside the process: from the datagram's arrival to this send
             self.latency_us.append(time.monotonic_ns() // 1000 - self._rx_host_us)
-        if self.recorder is not None:
-            self.recorder.write(buf)
-        if dest == "all":
-            for link in self.links.values():
+        names = list(self.links) if dest == "all" else [dest]
+        for i, name in enumerate(names):
+            buf = self.core.enc.pack(msg, name)  # each link its own sequence (mavio.Encoder.pack)
+            if i == 0 and self.recorder is not None:
+                self.recorder.write(buf)
+            link = self.links.get(name)
+            if link is not None:
                 self._send(link, buf)
-        else:
-            one = self.links.get(dest)
-            if one is not None:
-                self._send(one, buf)
 
     def _send(self, link: Any, buf: bytes) -> None:
         """Send on one link, signed when the link signs (a frame that cannot be signed goes as it is)."""

@@ -1,4 +1,5 @@
-"""Ground-station link over loopback UDP: routing both ways and the parameter protocol, live."""
+"""Ground-station link over loopback UDP: routing both ways, the filtered GCS stream, per-link sequence
+numbers and the parameter protocol, live."""
 
 from __future__ import annotations
 
@@ -11,7 +12,17 @@ import pytest
 from pymavlink.dialects.v20 import ardupilotmega as mav2
 
 from companion.config import KEYS, SCHEMA
-from tests.replay.test_service_peer import SPEED, T0_US, Gcs, Peer, fly, open_peer, start_service, wait_port
+from tests.replay.test_service_peer import (
+    SPEED,
+    T0_US,
+    Gcs,
+    Peer,
+    fly,
+    open_peer,
+    sequence_gaps,
+    start_service,
+    wait_port,
+)
 
 pytestmark = [pytest.mark.e2e, pytest.mark.slow]
 
@@ -26,6 +37,7 @@ class Run:
     marks: dict[str, float]
     rate_before_hz: float
     rate_after_hz: float
+    wall_s: float  # how long the GCS was connected
 
 
 @pytest.fixture(scope="module")
@@ -35,9 +47,13 @@ def run() -> Run:
         task = asyncio.create_task(svc.run())
         port = await wait_port(svc)
         gport = await wait_port(svc, "gcs")
-        peer = await open_peer(port, Peer())
         gcs = Gcs()
         await asyncio.get_running_loop().create_datagram_endpoint(lambda: gcs, remote_addr=("127.0.0.1", gport))
+        # the GCS is there before the autopilot: it would see the ACKs of the service's stream requests
+        gcs.send(gcs.mav.heartbeat_encode(mav2.MAV_TYPE_GCS, mav2.MAV_AUTOPILOT_INVALID, 0, 0, 0))
+        await asyncio.sleep(0.1)
+        connected = time.monotonic()
+        peer = await open_peer(port, Peer())
         marks: dict[str, float] = {}
         t = await fly(peer, 6.0, speed=SPEED)
         gcs.send(gcs.mav.heartbeat_encode(mav2.MAV_TYPE_GCS, mav2.MAV_AUTOPILOT_INVALID, 0, 0, 0))
@@ -58,6 +74,7 @@ def run() -> Run:
         gcs.send(gcs.mav.param_set_encode(1, 197, b"NAV_OUT_RATE", 10.0, mav2.MAV_PARAM_TYPE_REAL32))
         t = await fly(peer, 6.0, speed=SPEED, start_us=t_set)
         await asyncio.sleep(0.1)
+        wall_s = time.monotonic() - connected
         svc.stop()
         await asyncio.wait_for(task, 3.0)
         peer.close()
@@ -65,7 +82,7 @@ def run() -> Run:
         vpe = np.array([m.usec for m in peer.of_type("VISION_POSITION_ESTIMATE")]) * 1e-6
         before = vpe[(vpe > (T0_US * 1e-6 + 3)) & (vpe < t_set * 1e-6)]
         after = vpe[vpe > t_set * 1e-6 + 1.0]
-        return Run(peer, gcs, marks, (len(before) - 1) / np.ptp(before), (len(after) - 1) / np.ptp(after))
+        return Run(peer, gcs, marks, (len(before) - 1) / np.ptp(before), (len(after) - 1) / np.ptp(after), wall_s)
 
     return asyncio.run(main())
 
@@ -110,10 +127,35 @@ class TestRouting:
     """Traffic is routed both ways between GCS and autopilot, never echoed to its origin."""
 
     def test_autopilot_traffic_reaches_gcs(self, run: Run) -> None:
-        """The autopilot's HIGHRES_IMU and HEARTBEAT reach the GCS unchanged (from 1/1)."""
-        imu = [m for m in run.gcs.of_type("HIGHRES_IMU") if (m.get_srcSystem(), m.get_srcComponent()) == (1, 1)]
-        assert len(imu) > 100
-        assert any(m.get_srcComponent() == 1 for m in run.gcs.of_type("HEARTBEAT"))
+        """The autopilot's HEARTBEAT and GPS_RAW_INT reach the GCS at their own rate, from 1/1."""
+        hb = [m for m in run.gcs.of_type("HEARTBEAT") if m.get_srcComponent() == 1]
+        gps = [m for m in run.gcs.of_type("GPS_RAW_INT") if (m.get_srcSystem(), m.get_srcComponent()) == (1, 1)]
+        # the peer sends 10 GPS_RAW_INT and 1 HEARTBEAT per second of sensor time, SPEED x wall time
+        assert len(gps) >= 0.9 * 10 * SPEED * (run.wall_s - 0.5)
+        assert len(hb) >= 0.9 * SPEED * (run.wall_s - 0.5)
+
+    def test_high_rate_sensor_streams_limited(self, run: Run) -> None:
+        """The 100 Hz HIGHRES_IMU and 25 Hz ATTITUDE_QUATERNION the service asked for reach the GCS at 1 Hz
+        (link.gcs_forward_hz default), not at the rate they arrive."""
+        for kind in ("HIGHRES_IMU", "ATTITUDE_QUATERNION"):
+            n = len([m for m in run.gcs.of_type(kind) if m.get_srcComponent() == 1])
+            assert 0.8 * (run.wall_s - 1) <= n <= run.wall_s + 1, (kind, n, run.wall_s)
+
+    def test_messages_for_the_service_not_forwarded(self, run: Run) -> None:
+        """The autopilot's COMMAND_ACKs to the service's own stream requests (target 1/197) stay with it."""
+        to_us = [m for m in run.peer.commands if m.command == mav2.MAV_CMD_SET_MESSAGE_INTERVAL]
+        assert to_us  # the requests were made (and acknowledged by the peer to 1/197) while the GCS listened
+        acks = run.gcs.of_type("COMMAND_ACK")
+        assert not [a for a in acks if (a.target_system, a.target_component) == (1, 197)]
+
+    def test_no_sequence_gaps(self, run: Run) -> None:
+        """Each receiver sees gap-free sequences: the service's on both links (one counter per link), and the
+        autopilot's on the GCS link although most of its messages were filtered out (closed up)."""
+        on_gcs = sequence_gaps([m for _, m in run.gcs.received])
+        on_ap = sequence_gaps([m for _, m in run.peer.received])
+        assert on_gcs[(1, 197)] == 0 and on_gcs[(1, 1)] == 0, on_gcs
+        assert on_ap[(1, 197)] == 0, on_ap
+        assert len([m for _, m in run.gcs.received if m.get_srcComponent() == 1]) > 200  # counted over many
 
     def test_gcs_traffic_reaches_autopilot(self, run: Run) -> None:
         """The GCS HEARTBEAT and its COMMAND_LONG for the autopilot arrive there; the ACK comes back."""

@@ -268,15 +268,16 @@ async def fly(peer: Peer, duration_s: float, *, speed: float = 10.0, start_us: i
 
 @dataclass
 class Gcs(asyncio.DatagramProtocol):
-    """A ground station on a real UDP socket (sysid/190); signs what it sends with ``key`` when given
+    """A ground station on a real UDP socket (sysid/compid); signs what it sends with ``key`` when given
     (pymavlink's MAVLinkSigning). ``received`` keeps (monotonic time, message) of what it is sent."""
 
     sysid: int = 255
     key: bytes | None = None
     received: list[tuple[float, Any]] = field(default_factory=list)
+    compid: int = 190
 
     def __post_init__(self) -> None:
-        self.mav = mav2.MAVLink(None, srcSystem=self.sysid, srcComponent=190)
+        self.mav = mav2.MAVLink(None, srcSystem=self.sysid, srcComponent=self.compid)
         if self.key is not None:
             self.mav.signing.secret_key = self.key
             self.mav.signing.link_id = 0
@@ -305,3 +306,18 @@ class Gcs(asyncio.DatagramProtocol):
 
     def of_type(self, kind: str, since: float = 0.0) -> list[Any]:
         return [m for t, m in self.received if m.get_type() == kind and t >= since]
+
+
+def sequence_gaps(msgs: list[Any]) -> dict[tuple[int, int], int]:
+    """Messages missing from each sender's sequence numbers, per (sysid, compid), in arrival order: what
+    a ground station reports as packet loss (pymavlink's mavutil counts it the same way)."""
+    last: dict[tuple[int, int], int] = {}
+    gaps: dict[tuple[int, int], int] = {}
+    for m in msgs:
+        who = (m.get_srcSystem(), m.get_srcComponent())
+        if who in last:
+            gaps[who] = gaps.get(who, 0) + (m.get_seq() - last[who] - 1) % 256
+        else:
+            gaps.setdefault(who, 0)
+        last[who] = m.get_seq()
+    return gaps
