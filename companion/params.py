@@ -78,7 +78,6 @@ class ParamServer:
             if unsafe:
                 return self._value(i), f"{pid}: {unsafe}"
             self.cfg.set(k.path, checked)
-        except ConfigError as exc:
-            why = str(exc).replace(k.path, pid, 1)
-            return self._value(i), why
+        except ConfigError:  # out of range: said as docs/security.md promises, `<PARAM>: <why>`
+            return self._value(i), f"{pid}: {value:g} is out of range, expected {k.expectation()}"
         return self._value(i), ""

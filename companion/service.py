@@ -60,7 +60,8 @@ from typing import Any
 import numpy as np
 from pymavlink.dialects.v20 import ardupilotmega as mav2
 
-from companion.config import Config, Value, parse_sysids
+from companion.access import RefusalNotices, refusal
+from companion.config import Config, Value
 from companion.mavio import (
     ATT_TYPES,
     GPS_TYPES,
@@ -155,6 +156,7 @@ class Core:
         self.notifier = notifier
         self.counters: Counter[str] = Counter()
         self.params = ParamServer(cfg, check=self._param_safe)
+        self.refusal_notices = RefusalNotices()  # security.param_sysids refusals: which are logged and said
         self.enc = Encoder(int(cfg["mavlink.sysid"]) or 1, int(cfg["mavlink.compid"]))
         # autopilot identity
         self.ap_sysid: int | None = int(cfg["mavlink.sysid"]) or None
@@ -319,6 +321,8 @@ class Core:
         if self.ap_sysid is not None and src_sys != self.ap_sysid:
             if kind in MSG_ID:
                 self.reject("other_system", sysid=src_sys)
+            elif kind in ("PARAM_SET", "COMMAND_LONG"):
+                self._on_service_message(msg, host_us, link)  # refused there (companion.access), and said so
             return
         self.seen_host_us[kind] = host_us
         try:
@@ -1002,17 +1006,21 @@ class Core:
             return True, True
         return tc == self.enc.compid, False
 
-    def _sysid_allowed(self, sysid: int) -> bool:
-        """security.param_sysids: may this system set parameters and command the companion?"""
-        ids, vehicle = parse_sysids(str(self.cfg["security.param_sysids"]))
-        return sysid in ids or (vehicle and self.ap_sysid is not None and sysid == self.ap_sysid)
+    def _refusal(self, msg: Any, link: str) -> str:
+        """security.param_sysids, by link and system id (companion.access): "" or why the sender may not
+        set parameters or command the companion."""
+        return refusal(str(self.cfg["security.param_sysids"]), link, msg.get_srcSystem(), self.ap_sysid)
 
-    def _refuse_sysid(self, kind: str, sysid: int, **kw: Any) -> None:
+    def _refuse_sender(self, kind: str, what: str, msg: Any, link: str, why: str) -> None:
+        """Count a refused sender; log it (sender and link) and say it in a STATUSTEXT when
+        companion.access.RefusalNotices says so (not every message of a flood)."""
         reason = f"{kind.lower()}_sysid_refused"
-        self.reject(reason, sysid=sysid, **kw)
-        n = self.counters[reason]
-        if n == 1 or math.log10(n).is_integer():  # a flood must not become a STATUSTEXT flood
-            self.text("warning", f"Nav: {kind} from sysid {sysid} refused (not in security.param_sysids)")
+        self.counters[reason] += 1
+        sysid, compid = msg.get_srcSystem(), msg.get_srcComponent()
+        if self.refusal_notices.due((link, sysid, compid), self.host_us):
+            self.log.warning("change_refused", message=kind, what=what, sysid=sysid, compid=compid, link=link,
+                             why=why, count=self.counters[reason])
+            self.text("warning", f"Nav: {what}: refused, {why}")
 
     def _param_safe(self, path: str, value: Value) -> str:
         """"" if the filter would accept the configuration with ``path = value``, else why not."""
@@ -1031,11 +1039,13 @@ class Core:
         if kind == "TIMESYNC":
             self._on_timesync(msg, host_us, link)
             return
-        if kind not in ("PARAM_REQUEST_LIST", "PARAM_REQUEST_READ", "PARAM_SET", "COMMAND_LONG"):
+        if kind not in ("PARAM_REQUEST_LIST", "PARAM_REQUEST_READ", "PARAM_SET", "COMMAND_LONG",
+                        "FILE_TRANSFER_PROTOCOL"):
             return
         mine, _bcast = self.addressed_to_us(msg)
         if not mine:
             return
+        sender = {"sysid": msg.get_srcSystem(), "compid": msg.get_srcComponent(), "link": link}
         if kind == "PARAM_REQUEST_LIST":
             for one in self.params.all():
                 self.emit(link, self.enc.param_value(one.param_id, one.value, one.param_type, one.count, one.index))
@@ -1045,32 +1055,53 @@ class Core:
                 self.reject("param_unknown", param=msg.param_id)
                 return
             self.emit(link, self.enc.param_value(pv.param_id, pv.value, pv.param_type, pv.count, pv.index))
-        elif kind == "PARAM_SET" and not self._sysid_allowed(msg.get_srcSystem()):
+        elif kind == "PARAM_SET" and (denied := self._refusal(msg, link)):
             # security.param_sysids: the value stays, the sender is told (PARAM_VALUE + STATUSTEXT)
             pv = self.params.read(msg.param_id, -1)
-            self._refuse_sysid("PARAM_SET", msg.get_srcSystem(), param=str(msg.param_id)[:16])
+            self._refuse_sender(kind, str(msg.param_id).rstrip("\x00")[:16], msg, link, denied)
             if pv is not None:
                 self.emit(link, self.enc.param_value(pv.param_id, pv.value, pv.param_type, pv.count, pv.index))
         elif kind == "PARAM_SET":
             pv, why = self.params.set(msg.param_id, float(msg.param_value))
-            if pv is None:
-                self.text("warning", f"Nav: {why}")
-                return
+            pid = str(msg.param_id).rstrip("\x00")[:16]
             if why:
+                self.log.warning("param_set_refused", param=pid, value=float(msg.param_value), why=why, **sender)
                 self.text("warning", f"Nav: {why}"[:200])
-            else:
-                self.text("info", f"Nav: {pv.param_id} set to {pv.value:g}")
+            if pv is None:
+                return
+            if not why:
+                self.log.info("param_set", param=pid, value=pv.value, **sender)
+                self.text("info", f"Nav: {pv.param_id} set to {pv.value:g} by {sender['sysid']}/{sender['compid']} "
+                                  f"({link})")
             self.emit("all", self.enc.param_value(pv.param_id, pv.value, pv.param_type, pv.count, pv.index))
+        elif kind == "FILE_TRANSFER_PROTOCOL" and msg.target_component == self.enc.compid:
+            self._on_ftp(msg, link, sender)
         elif kind == "COMMAND_LONG" and msg.target_component == self.enc.compid:
             # commands addressed to the companion itself: acknowledge what we support
             result = mav2.MAV_RESULT_UNSUPPORTED
-            if not self._sysid_allowed(msg.get_srcSystem()):
-                self._refuse_sysid("COMMAND_LONG", msg.get_srcSystem(), command=int(msg.command))
+            if denied := self._refusal(msg, link):
+                self._refuse_sender(kind, f"command {int(msg.command)}", msg, link, denied)
                 result = mav2.MAV_RESULT_DENIED
             elif msg.command == mav2.MAV_CMD_REQUEST_MESSAGE and int(msg.param1) == mav2.MAVLINK_MSG_ID_HEARTBEAT:
                 self.emit(link, self.enc.heartbeat())
                 result = mav2.MAV_RESULT_ACCEPTED
             self.emit(link, self.enc.command_ack(msg.command, result, msg.get_srcSystem(), msg.get_srcComponent()))
+
+    def _on_ftp(self, msg: Any, link: str, sender: dict[str, Any]) -> None:
+        """MAVLink FTP to the companion: nothing is served, every request is answered at once (companion.ftp),
+        so that a ground station falls back to PARAM_REQUEST_LIST without its time-out."""
+        from companion import ftp
+
+        answer = ftp.reply(msg.payload)
+        if answer is None:
+            return
+        payload, opcode, error = answer
+        self.counters["ftp_answered"] += 1
+        n = self.counters["ftp_answered"]
+        if n == 1 or math.log10(n).is_integer():
+            self.log.info("ftp_answered", count=n, request=int(bytes(msg.payload)[3]), path=ftp.path_of(msg.payload),
+                          reply="ACK" if opcode == ftp.ACK else "NAK", error=error, **sender)
+        self.emit(link, self.enc.ftp(msg.get_srcSystem(), msg.get_srcComponent(), payload))
 
 
 # ======================================================================== asyncio service
