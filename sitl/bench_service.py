@@ -12,9 +12,13 @@ measures, printing the figures:
   ``service_stop`` log line, stay 0), the estimates keep their rate in sensor time and the service does not
   fall behind (the last estimate arrives within 0.5 s of the last IMU message);
 - a baseline: p50/p99 round trip of a trivial UDP echo process, to read the latency figures against the
-  machine's own scheduling noise (the load average is printed too).
+  machine's own scheduling noise (the load average is printed too);
+- the GCS link's byte rate (issue 17): bytes per second a ground station on ``--gcs`` receives while the
+  autopilot streams 100 Hz IMU (25 Hz attitude, 10 Hz GPS) in real time, with the default
+  ``link.gcs_forward_hz`` and with the filter off (empty: everything forwarded, as before issue 17).
 
 Goals (issue 4): p99 < 2 ms at 100 Hz; 400 Hz sustained; 10x replay without drops; < 10 % CPU at 100 Hz.
+Goal (issue 17): <= 3 kB/s on the GCS link with the default filter (a 57,600-baud radio carries ~5.7 kB/s).
 """
 
 from __future__ import annotations
@@ -106,9 +110,11 @@ class _Autopilot(asyncio.DatagramProtocol):
                                                   0, 300, 300, 100, 0, 0))
 
 
-def _spawn(port: int, sets: list[str], log_path: Path) -> subprocess.Popen[bytes]:
+def _spawn(port: int, sets: list[str], log_path: Path, gcs_port: int | None = None) -> subprocess.Popen[bytes]:
     cmd = [*entry_point("companion"), "run", "--autopilot", f"udpin:127.0.0.1:{port}", "--no-record",
            "--log-format", "json"]
+    if gcs_port is not None:
+        cmd += ["--gcs", f"udpin:127.0.0.1:{gcs_port}"]
     for s in sets:
         cmd += ["--set", s]
     return subprocess.Popen(cmd, stdout=log_path.open("wb"), stderr=subprocess.STDOUT)
@@ -120,13 +126,38 @@ def _cpu_s(pid: int) -> float:
     return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
 
 
+class _Gcs(asyncio.DatagramProtocol):
+    """A ground station that only counts what it is sent (bytes, from a given moment on)."""
+
+    def __init__(self) -> None:
+        self.transport: Any = None
+        self.count_from = math.inf
+        self.bytes = 0
+
+    def connection_made(self, transport: Any) -> None:
+        self.transport = transport
+
+    def error_received(self, exc: Exception) -> None:
+        pass
+
+    def datagram_received(self, data: bytes, addr: Any) -> None:
+        if time.perf_counter() >= self.count_from:
+            self.bytes += len(data)
+
+
 async def _run(rate_hz: float, duration_s: float, speed: float, sets: list[str], cpu_pid_box: list[int],
-               tmp: Path) -> dict[str, float]:
+               tmp: Path, gcs: _Gcs | None = None) -> dict[str, float]:
     port = free_udp_port()
-    proc = _spawn(port, sets, tmp / f"service-{rate_hz:g}-{speed:g}.log")
+    gcs_port = free_udp_port()
+    proc = _spawn(port, sets, tmp / f"service-{rate_hz:g}-{speed:g}.log", None if gcs is None else gcs_port)
     loop = asyncio.get_running_loop()
     ap = _Autopilot(rate_hz)
     transport, _ = await loop.create_datagram_endpoint(lambda: ap, remote_addr=("127.0.0.1", port))
+    gcs_transport = None
+    if gcs is not None:
+        gcs_transport, _ = await loop.create_datagram_endpoint(lambda: gcs, remote_addr=("127.0.0.1", gcs_port))
+    gcs_mav = ap.mav2.MAVLink(None, srcSystem=255, srcComponent=190)
+    gcs_hb = gcs_mav.heartbeat_encode(ap.mav2.MAV_TYPE_GCS, ap.mav2.MAV_AUTOPILOT_INVALID, 0, 0, 0).pack(gcs_mav)
     out: dict[str, float] = {}
     try:
         deadline = time.monotonic() + 30.0
@@ -149,8 +180,14 @@ async def _run(rate_hz: float, duration_s: float, speed: float, sets: list[str],
                 t += ap.dt_us
             if cpu0 is None and t - T0_US > 3_000_000:
                 cpu0, cpu_wall0 = _cpu_s(proc.pid), time.perf_counter()
+                if gcs is not None:
+                    gcs.count_from = cpu_wall0
+            if gcs_transport is not None and (t - T0_US) % 1_000_000 < ap.dt_us:
+                gcs_transport.sendto(gcs_hb)  # the service's udpin GCS link answers the last sender
             await asyncio.sleep(0.0005)
         last_sent = time.perf_counter()
+        if gcs is not None:
+            out["gcs_Bps"] = gcs.bytes / (last_sent - gcs.count_from)
         if cpu0 is not None:
             out["cpu_pct"] = 100.0 * (_cpu_s(proc.pid) - cpu0) / (time.perf_counter() - cpu_wall0)
         await asyncio.sleep(1.0)
@@ -166,6 +203,8 @@ async def _run(rate_hz: float, duration_s: float, speed: float, sets: list[str],
         out["behind_s"] = (max(ap.est_wall.values()) - last_sent) if ap.est_wall else math.inf
     finally:
         transport.close()
+        if gcs_transport is not None:
+            gcs_transport.close()
         proc.terminate()
         try:
             proc.wait(5)
@@ -266,6 +305,13 @@ def run(args: argparse.Namespace) -> int:
     p50e, p99e = asyncio.run(_echo_baseline(min(secs, 5.0), 100.0))
     print(f"{'UDP echo':>10} {p50e:8.3f} {p99e:8.3f}   (a trivial echo process: this machine's own noise)")
     print(f"load average: {os.getloadavg()[0]:.2f} on {os.cpu_count()} cores")
+    print()
+    print("GCS link: bytes/s a ground station receives while the autopilot streams 100 Hz IMU, 25 Hz attitude,")
+    print("10 Hz GPS in real time (goal <= 3 kB/s with the default link.gcs_forward_hz; a 57,600-baud radio")
+    print("carries ~5.7 kB/s)")
+    for label, sets in (("default filter", []), ("no filter", ["link.gcs_forward_hz="])):
+        r = asyncio.run(_run(100.0, max(secs, 6.0), 1.0, sets, box, tmp, _Gcs()))
+        print(f"{label:>15}: {r.get('gcs_Bps', math.nan):8.0f} B/s")
     print()
     print("replay of a 100 Hz stream at the default configuration (30 Hz estimates)")
     print(f"{'speed-up':>9} {'estimates':>10} {'expected':>9} {'IMU gaps':>9} {'q drops':>8} {'behind s':>9}  verdict")
