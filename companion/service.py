@@ -1071,8 +1071,8 @@ class Core:
                 return
             if not why:
                 self.log.info("param_set", param=pid, value=pv.value, **sender)
-                self.text("info", f"Nav: {pv.param_id} set to {pv.value:g} by {sender['sysid']}/{sender['compid']} "
-                                  f"({link})")
+                by = f"{sender['sysid']}/{sender['compid']} ({link})"
+                self.text("info", f"Nav: {pv.param_id} set to {pv.value:g} by {by}")
             self.emit("all", self.enc.param_value(pv.param_id, pv.value, pv.param_type, pv.count, pv.index))
         elif kind == "FILE_TRANSFER_PROTOCOL" and msg.target_component == self.enc.compid:
             self._on_ftp(msg, link, sender)
