@@ -130,15 +130,8 @@ class _Gcs(asyncio.DatagramProtocol):
     """A ground station that only counts what it is sent (bytes, from a given moment on)."""
 
     def __init__(self) -> None:
-        self.transport: Any = None
         self.count_from = math.inf
         self.bytes = 0
-
-    def connection_made(self, transport: Any) -> None:
-        self.transport = transport
-
-    def error_received(self, exc: Exception) -> None:
-        pass
 
     def datagram_received(self, data: bytes, addr: Any) -> None:
         if time.perf_counter() >= self.count_from:
