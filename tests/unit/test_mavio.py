@@ -165,7 +165,9 @@ class TestEncode:
         enc = Encoder(1, 197)
         buf = enc.pack(enc.heartbeat())
         assert buf[:19].hex() == "fd09000000 01c5000000 0000000012080004 03".replace(" ", "")
-        assert enc.mav.seq == 1  # advanced by us; pack() does not
+        # advanced by us (pack() does not), one sequence per link (issue 17)
+        assert enc.pack(enc.heartbeat(), "gcs")[4] == 0 and enc.pack(enc.heartbeat(), "gcs")[4] == 1
+        assert enc.pack(enc.heartbeat())[4] == 1
 
     def test_vision_position_estimate(self) -> None:
         """usec = state time; covariance diagonal at 0, 6, 11, 15, 18, 20; attitude floor applied."""
