@@ -427,7 +427,7 @@ def _cross_check(cfg: Config) -> None:
             try:
                 parse_url(cfg[key])
             except LinkError as exc:
-                raise ConfigError(f"{key} = {cfg[key]!r}: {exc}") from None
+                raise ConfigError(f"{key}: {exc}") from None  # the LinkError names the value
     parse_sysids(str(cfg["security.param_sysids"]))
     for key in ("security.gcs_signing_key_file", "security.autopilot_signing_key_file"):
         if cfg[key]:
@@ -439,10 +439,17 @@ def _cross_check(cfg: Config) -> None:
                 raise ConfigError(f"{key}: {exc}") from None
     for key, kinds in (("inputs.imu", ("mti",)), ("inputs.gps", ("novatel", "nmea"))):
         v = str(cfg[key])
-        kind, sep, dev = v.partition(":")
-        if v != "mavlink" and (kind not in kinds or not sep or not dev):
-            forms = ", ".join(k + ":DEV[:BAUD]" for k in kinds)
-            raise ConfigError(f"{key} = {v!r}: expected mavlink or {forms}")
+        if v == "mavlink":
+            continue
+        forms = "mavlink or " + ", ".join(k + ":DEV[:BAUD][,key=value...]" for k in kinds)
+        if v.partition(":")[0].strip().lower() not in kinds:
+            raise ConfigError(f"{key} = {v!r}: expected {forms}")
+        from companion.drivers.sources import SpecError, check_spec
+
+        try:
+            check_spec(v)
+        except SpecError as exc:
+            raise ConfigError(f"{key}: {exc} (accepted: {forms})") from None
 
 
 def parse_sysids(text: str) -> tuple[frozenset[int], bool]:

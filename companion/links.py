@@ -16,7 +16,9 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
+import ipaddress
 import os
+import re
 import socket
 import time
 from collections.abc import Callable
@@ -44,36 +46,103 @@ class LinkSpec:
         return f"{self.kind}:{self.host}:{self.port}"
 
 
+# What every link URL may look like; the text of each LinkError ends with it.
+LINK_FORMS = ("udpin:ADDR:PORT (or udp:ADDR:PORT), udpout:ADDR:PORT, tcp:ADDR:PORT, tcpin:ADDR:PORT, "
+              "DEVICE[:BAUD], DEVICE,BAUD or serial:DEVICE[:BAUD] (DEVICE a path such as /dev/ttyAMA0, or COMn); "
+              "ADDR an IPv4 address, a host name or [IPv6]")
+_SCHEMES = {"udp": "udpin", "udpin": "udpin", "udpout": "udpout", "tcp": "tcp", "tcpin": "tcpin"}
+MIN_BAUD, MAX_BAUD = 50, 20_000_000  # pyserial takes any rate the driver does; beyond this it is a typo
+_HOST_LABEL = re.compile(r"[A-Za-z0-9](?:[A-Za-z0-9-]{0,61}[A-Za-z0-9])?")
+_COM_PORT = re.compile(r"COM[0-9]+", re.IGNORECASE)
+
+
 def parse_url(url: str) -> LinkSpec:
-    """A pymavlink-style connection string -> :class:`LinkSpec` (:class:`LinkError` if malformed)."""
+    """A pymavlink-style connection string -> :class:`LinkSpec`; :class:`LinkError` (naming the part that
+    is wrong and :data:`LINK_FORMS`) for anything else: an unknown scheme is an error, never a serial
+    device."""
     text = url.strip()
     if not text:
-        raise LinkError("empty link URL")
+        raise LinkError(f"empty link URL; expected {LINK_FORMS}")
     head, sep, rest = text.partition(":")
-    kind = {"udp": "udpin", "udpin": "udpin", "udpout": "udpout", "tcp": "tcp", "tcpin": "tcpin"}.get(head)
+    kind = _SCHEMES.get(head.lower())
     if kind and sep:
-        host, sep2, port_s = rest.rpartition(":")
-        if not sep2:
-            raise LinkError(f"{url!r}: expected {head}:ADDR:PORT")
-        try:
-            port = int(port_s)
-        except ValueError:
-            raise LinkError(f"{url!r}: port {port_s!r} is not a number") from None
-        if not 0 <= port <= 65535 or (kind in ("udpout", "tcp") and port == 0):
-            raise LinkError(f"{url!r}: port {port} out of range")
-        host = host.strip("[]") or ("0.0.0.0" if kind in ("udpin", "tcpin") else "127.0.0.1")
+        host, port = _host_port(url, head, rest, listening=kind in ("udpin", "tcpin"))
         return LinkSpec(kind, host=host, port=port)
-    if head == "serial" and sep:
+    if head.lower() == "serial" and sep:
         text = rest
-    dev, baud = text, 115200
+    elif sep and not _is_device(head):
+        raise LinkError(f"{url!r}: unknown scheme {head + ':'!r}; expected {LINK_FORMS}")
+    dev, baud = parse_device(text, url=url, default_baud=115200, forms=LINK_FORMS)
+    return LinkSpec("serial", device=dev, baud=baud)
+
+
+def _host_port(url: str, head: str, rest: str, *, listening: bool) -> tuple[str, int]:
+    form = f"{head}:ADDR:PORT"
+    host, sep, port_s = rest.rpartition(":")
+    if not sep:
+        raise LinkError(f"{url!r}: no port; expected {form}")
+    if not port_s.strip().isdigit():
+        raise LinkError(f"{url!r}: port {port_s!r} is not a number; expected {form} with PORT in 1..65535")
+    port = int(port_s)
+    lowest = 0 if listening else 1  # a listening port of 0 takes any free one
+    if not lowest <= port <= 65535:
+        raise LinkError(f"{url!r}: port {port} out of range {lowest}..65535; expected {form}")
+    if host.startswith("[") and host.endswith("]"):
+        try:
+            return str(ipaddress.IPv6Address(host[1:-1])), port
+        except ValueError:
+            raise LinkError(f"{url!r}: {host!r} is not an IPv6 address; expected {form}") from None
+    if not host:
+        return ("0.0.0.0" if listening else "127.0.0.1"), port
+    if ":" in host:
+        raise LinkError(f"{url!r}: {host!r} is not an address (one PORT after it; an IPv6 address goes in "
+                        f"[brackets]); expected {form}")
+    if not _valid_host(host):
+        raise LinkError(f"{url!r}: {host!r} is neither an IPv4 address nor a host name; expected {form}")
+    return host, port
+
+
+def _valid_host(host: str) -> bool:
+    labels = host.rstrip(".").split(".")
+    if all(label.isdigit() for label in labels):
+        try:
+            ipaddress.IPv4Address(host)
+        except ValueError:
+            return False
+        return True
+    return len(host) <= 253 and all(_HOST_LABEL.fullmatch(label) for label in labels)
+
+
+def _is_device(text: str) -> bool:
+    """A serial device: a path (``/dev/ttyUSB0``, ``./pty``) or a Windows ``COMn`` port."""
+    return "/" in text or bool(_COM_PORT.fullmatch(text))
+
+
+def parse_device(text: str, *, url: str, default_baud: int, forms: str) -> tuple[str, int]:
+    """``DEVICE[:BAUD]`` or ``DEVICE,BAUD`` -> (device, baud) for the links and the direct-sensor sources.
+
+    A suffix that is not a baud rate is an error (``/dev/ttyS1:abc``, ``:-5``), except a suffix that is
+    part of a device name (``/dev/serial/by-path/...-usb-0:1.2:1.0``: it holds '-', '.' or '/')."""
+    dev, baud = text, default_baud
     for s in (",", ":"):
         d, sp, b = text.rpartition(s)
-        if sp and b.isdigit():
+        if not sp:
+            continue
+        b = b.strip()
+        if b.isdigit():
             dev, baud = d, int(b)
             break
-    if not dev or baud <= 0:
-        raise LinkError(f"{url!r}: expected DEVICE[:BAUD]")
-    return LinkSpec("serial", device=dev, baud=baud)
+        if s == ":" and ("." in b or "/" in b or "-" in b[1:]):
+            continue  # part of a by-path / by-id device name
+        raise LinkError(f"{url!r}: baud rate {b!r} is not a number; expected DEVICE[:BAUD] with BAUD in "
+                        f"{MIN_BAUD}..{MAX_BAUD}")
+    if not dev or not _is_device(dev):
+        raise LinkError(f"{url!r}: {dev!r} is not a serial device (a path such as /dev/ttyUSB0, or COMn); "
+                        f"expected {forms}")
+    if not MIN_BAUD <= baud <= MAX_BAUD:
+        raise LinkError(f"{url!r}: baud rate {baud} out of range; expected DEVICE[:BAUD] with BAUD in "
+                        f"{MIN_BAUD}..{MAX_BAUD}")
+    return dev, baud
 
 
 def host_now_us() -> int:

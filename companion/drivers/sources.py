@@ -53,6 +53,7 @@ from companion.drivers.timing import (
     DeviceImuSample,
     Unwrapper,
 )
+from companion.links import LinkError, parse_device
 from estimator.types import NAN
 
 KINDS = ("mti", "novatel", "nmea")
@@ -73,12 +74,11 @@ def parse_spec(spec: str) -> tuple[str, str, int, dict[str, str]]:
         raise SpecError(f"unknown direct sensor kind {kind!r} in {spec!r}; expected one of {', '.join(KINDS)}")
     if not sep or not rest:
         raise SpecError(f"missing device in {spec!r}; expected {kind}:DEVICE[:BAUD]")
-    device, baud = rest, DEFAULT_BAUD[kind]
-    dev, sep, tail = rest.rpartition(":")
-    if sep and tail.isdigit():
-        device, baud = dev, int(tail)
-    if baud <= 0:
-        raise SpecError(f"bad baud rate in {spec!r}")
+    try:
+        device, baud = parse_device(rest, url=spec, default_baud=DEFAULT_BAUD[kind],
+                                    forms=f"{kind}:DEVICE[:BAUD][,key=value...]")
+    except LinkError as exc:
+        raise SpecError(str(exc)) from None
     options: dict[str, str] = {}
     for o in opts:
         k, eq, v = o.partition("=")
@@ -89,6 +89,20 @@ def parse_spec(spec: str) -> tuple[str, str, int, dict[str, str]]:
 
 
 COMMON_RATES = ("imu_rate_hz", "attitude_rate_hz", "gps_rate_hz")
+
+
+def check_spec(spec: str) -> None:
+    """:class:`SpecError` unless ``spec`` builds a source: kind, device, baud and every option (the
+    configuration check; nothing is opened)."""
+    open_source(spec, on_sample=lambda _sample: None, log=_NO_LOG)
+
+
+class _NoLog:
+    def __getattr__(self, _name: str) -> Any:
+        return lambda *a, **k: None
+
+
+_NO_LOG = _NoLog()
 
 
 def open_source(spec: str, *, on_sample: Callable[[object], None], log: Any = None, **options: Any) -> SensorSource:

@@ -31,17 +31,36 @@ class TestParseUrl:
             ("/dev/ttyUSB0,57600", LinkSpec("serial", device="/dev/ttyUSB0", baud=57600)),
             ("/dev/ttyACM0", LinkSpec("serial", device="/dev/ttyACM0", baud=115200)),
             ("serial:/dev/ttyS1:9600", LinkSpec("serial", device="/dev/ttyS1", baud=9600)),
+            ("tcp:localhost:5760", LinkSpec("tcp", "localhost", 5760)),
+            ("udpin:[::1]:14550", LinkSpec("udpin", "::1", 14550)),
+            ("udpin::14550", LinkSpec("udpin", "0.0.0.0", 14550)),
+            ("COM3:57600", LinkSpec("serial", device="COM3", baud=57600)),
+            ("/dev/serial/by-path/pci-0000:00:14.0-usb-0:1:1.0-port0",
+             LinkSpec("serial", device="/dev/serial/by-path/pci-0000:00:14.0-usb-0:1:1.0-port0")),
+            ("/dev/serial/by-path/pci-0000:00:14.0-usb-0:1:1.0-port0:57600",
+             LinkSpec("serial", device="/dev/serial/by-path/pci-0000:00:14.0-usb-0:1:1.0-port0", baud=57600)),
         ],
     )
     def test_forms(self, url: str, spec: LinkSpec) -> None:
         """Each form parses to its transport, address and port (or device and baud)."""
         assert parse_url(url) == spec
 
-    @pytest.mark.parametrize("url", ["", "udpin:127.0.0.1", "tcp:host:x", "udpout:1.2.3.4:0", "tcp:h:70000"])
-    def test_malformed(self, url: str) -> None:
-        """Malformed strings are LinkErrors, not crashes."""
-        with pytest.raises(LinkError):
+    @pytest.mark.parametrize(
+        ("url", "why"),
+        [("", "empty"), ("udpin:127.0.0.1", "no port"), ("tcp:host:x", "port 'x'"), ("udpout:1.2.3.4:0", "port 0"),
+         ("tcp:h:70000", "port 70000"), ("udpn:127.0.0.1:14598", "unknown scheme 'udpn:'"),
+         ("blah:1:2:3", "unknown scheme 'blah:'"), ("/dev/ttyS1:abc", "baud rate 'abc'"),
+         ("/dev/ttyS1:-5", "baud rate '-5'"), ("/dev/ttyS1:10", "baud rate 10 out of range"),
+         ("udpin:0.0.0.0:14550:7", "'0.0.0.0:14550' is not an address"), ("nonsense", "not a serial device"),
+         ("tcp:999.1.1.1:5760", "neither an IPv4 address nor a host name"), ("udpin:[zz]:1", "not an IPv6")],
+    )
+    def test_malformed(self, url: str, why: str) -> None:
+        """Malformed strings (a scheme typo too: it is not a serial device) are LinkErrors that say what is
+        wrong and list the accepted forms, not crashes."""
+        with pytest.raises(LinkError) as exc:
             parse_url(url)
+        assert why in str(exc.value)
+        assert "ADDR:PORT" in str(exc.value) or "BAUD" in str(exc.value)
 
 
 def _collector() -> tuple[list[bytes], Any]:

@@ -72,6 +72,17 @@ class TestValidation:
             ("[outage\n", ["invalid TOML"]),
             ("[link]\nautopilot = \"udpin:127.0.0.1\"\n", ["link.autopilot", "ADDR:PORT"]),
             ("[inputs]\ngps = \"ublox:/dev/ttyS0\"\n", ["inputs.gps", "nmea:DEV"]),
+            # issue 19: each of these used to pass `config --check` (the typo became a serial device)
+            ("[link]\nautopilot = \"udpn:127.0.0.1:14598\"\n", ["link.autopilot", "unknown scheme 'udpn:'",
+                                                                "udpin:ADDR:PORT", "tcpin:ADDR:PORT"]),
+            ("[link]\nautopilot = \"/dev/ttyS1:abc\"\n", ["link.autopilot", "baud rate 'abc'"]),
+            ("[link]\nautopilot = \"udpin:0.0.0.0:14550:7\"\n", ["link.autopilot", "'0.0.0.0:14550'",
+                                                                 "udpin:ADDR:PORT"]),
+            ("[link]\nautopilot = \"blah:1:2:3\"\n", ["link.autopilot", "unknown scheme 'blah:'"]),
+            ("[link]\ngcs = \"nonsense\"\n", ["link.gcs", "'nonsense' is not a serial device", "udpout:ADDR:PORT"]),
+            ("[inputs]\nimu = \"mti:/dev/ttyUSB0:-5\"\n", ["inputs.imu", "baud rate '-5'", "mti:DEV[:BAUD]"]),
+            ("[inputs]\ngps = \"novatel:/dev/ttyS1:10\"\n", ["inputs.gps", "baud rate 10 out of range"]),
+            ("[inputs]\ngps = \"nmea:/dev/ttyS1,rate=5\"\n", ["inputs.gps", "unknown option 'rate'"]),
         ],
     )
     def test_errors_name_key_value_expectation(self, tmp_path: Path, text: str, needles: list[str]) -> None:
@@ -133,3 +144,23 @@ class TestCli:
         assert "link.autopilot" in capsys.readouterr().err
         assert companion_main(["run", "--imu", "gyro:/dev/x", "--no-record"]) == 2
         assert "inputs.imu" in capsys.readouterr().err
+
+    def test_run_refuses_scheme_typo(self, capsys: pytest.CaptureFixture[str]) -> None:
+        """`companion run --autopilot udpn:...` exits 2 at once instead of retrying a serial device for ever."""
+        assert companion_main(["run", "--autopilot", "udpn:127.0.0.1:14598", "--no-record"]) == 2
+        err = capsys.readouterr().err
+        assert "link.autopilot" in err and "unknown scheme 'udpn:'" in err and "udpin:ADDR:PORT" in err
+
+    @pytest.mark.parametrize(
+        ("key", "value"),
+        [("link.autopilot", "udpin:0.0.0.0:14550"), ("link.autopilot", "udp:127.0.0.1:14551"),
+         ("link.autopilot", "tcp:127.0.0.1:5760"), ("link.autopilot", "tcpin:0.0.0.0:5760"),
+         ("link.autopilot", "/dev/ttyAMA0:921600"), ("link.autopilot", "/dev/ttyUSB0,57600"),
+         ("link.autopilot", "serial:/dev/ttyS1:9600"), ("link.gcs", "udpout:192.168.1.10:14550"),
+         ("inputs.imu", "mti:/dev/ttyUSB0:115200"), ("inputs.imu", "mti:/dev/ttyUSB0,setup=0"),
+         ("inputs.gps", "novatel:/dev/ttyUSB1:115200"), ("inputs.gps", "novatel:/dev/ttyS1:57600,pos_period_s=0.1"),
+         ("inputs.gps", "nmea:/dev/ttyACM0")],
+    )
+    def test_documented_forms_still_pass(self, key: str, value: str) -> None:
+        """Every link and source form the docs and tests use is still accepted."""
+        assert build_config(None, {key: value})[key] == value

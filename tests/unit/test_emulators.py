@@ -279,7 +279,8 @@ class TestSpec:
             "novatel", "/dev/ttyS1", 57600, {"pos_period_s": "0.1"})  # fmt: skip
         assert parse_spec("nmea:/dev/ttyACM0")[2] == 9600
 
-    @pytest.mark.parametrize("spec", ["gps:/dev/x", "mti:", "mti:/dev/x,oops", "mavlink"])
+    @pytest.mark.parametrize("spec", ["gps:/dev/x", "mti:", "mti:/dev/x,oops", "mavlink", "mti:/dev/ttyUSB0:-5",
+                                      "novatel:/dev/ttyS1:abc", "nmea:ttyACM0"])
     def test_bad_specs(self, spec: str) -> None:
         """Unknown kinds, missing devices and malformed options are clear errors."""
         with pytest.raises(SpecError):
