@@ -1,6 +1,7 @@
-"""``sitl simulate SCENARIO --seed N --out DIR``: write a simulated flight's truth and sensor streams.
+"""``sitl simulate SCENARIO [--seed N] [--out DIR]``: write a simulated flight's truth and sensor streams.
 
-Files written to DIR (one row per sample, ``t_us`` in the autopilot time base):
+Files written to DIR (default ``out/simulate/SCENARIO-seedN``; one row per sample, ``t_us`` in the
+autopilot time base):
 
 - ``truth.csv``: t_us, pos_n/e/d_m, vel_n/e/d_mps, q_w/x/y/z, acc_x/y/z_mps2 (noise-free specific force),
   gyro_x/y/z_radps (noise-free, Earth rate included), roll/pitch/yaw_rad;
@@ -22,7 +23,13 @@ from pathlib import Path
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("scenario", help="scenario name (sitl/scenarios/NAME.toml) or path to a TOML file")
     parser.add_argument("--seed", type=int, default=None, help="sensor-noise seed (default: the scenario's)")
-    parser.add_argument("--out", type=Path, required=True, help="output folder (created)")
+    parser.add_argument("--out", type=Path, default=None,
+                        help="output folder, created (default: out/simulate/SCENARIO-seedN in the current folder)")
+
+
+def default_out(scenario_name: str, seed: int) -> Path:
+    """Where ``sitl simulate`` writes without ``--out`` (next to ``sitl replay``'s out/replay)."""
+    return Path("out") / "simulate" / f"{scenario_name}-seed{seed}"
 
 
 def flight_arrays(flight: object) -> dict[str, object]:
@@ -138,8 +145,9 @@ def run(args: argparse.Namespace) -> int:
         print(f"error: {exc}", file=sys.stderr)
         return 2
     flight = simulate(sc, args.seed)
-    counts = write_flight(flight, args.out)
+    out = args.out if args.out is not None else default_out(sc.name, flight.seed)
+    counts = write_flight(flight, out)
     outs = ", ".join(f"[{(a - flight.t0_us) / 1e6:g}, {(b - flight.t0_us) / 1e6:g}) s" for a, b in flight.outages)
     print(f"{sc.name} seed {flight.seed}: {sc.duration_s:g} s, " + ", ".join(f"{v} {k}" for k, v in counts.items())
-          + f"; outages {outs or 'none'}; written to {args.out}")
+          + f"; outages {outs or 'none'}; written to {out}")
     return 0

@@ -36,6 +36,16 @@ class TestSimulateCommand:
         assert float(npz["imu_acc_body_mps2"][0, 0]) == pytest.approx(float(rows[1][1]))
         assert np.all(npz["gnss_fix_type"][(npz["gnss_t_us"] >= 70_000_000) & (npz["gnss_t_us"] < 100_000_000)] == 1)
 
+    def test_out_defaults_to_a_documented_folder(
+        self, tmp_path: Path, monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str]
+    ) -> None:
+        """README's `sitl simulate SCENARIO` (no --out) works: out/simulate/NAME-seedN, said in the output."""
+        monkeypatch.chdir(tmp_path)
+        assert main(["simulate", "ardupilot-cruise-jam30"]) == 0
+        out = Path("out/simulate/ardupilot-cruise-jam30-seed1")
+        assert str(out) in capsys.readouterr().out
+        assert (tmp_path / out / "imu.csv").is_file() and (tmp_path / out / "meta.json").is_file()
+
     def test_bad_scenario_is_a_clear_error(self, tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
         """An unknown scenario exits 2 with the list of known ones."""
         assert main(["simulate", "nope", "--out", str(tmp_path)]) == 2
