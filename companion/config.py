@@ -270,7 +270,10 @@ SCHEMA: tuple[Key, ...] = (
     Key("ekf_source", "retries", int, 5, "", "retries of an unacknowledged or refused command", 0, 100),
     # --- recorder ----------------------------------------------------------------------------
     Key("recorder", "enabled", bool, True, "", "write every MAVLink message in and out to a .tlog"),
-    Key("recorder", "folder", str, "records", "", "folder of the .tlog files (created if missing)"),
+    Key("recorder", "folder", str, "auto", "",
+        "folder of the .tlog files (created if missing): auto = $STATE_DIRECTORY (systemd's StateDirectory, "
+        "/var/lib/companion); outside systemd `companion run` needs a folder here or --record-dir (or "
+        "--no-record), it never records into the current folder"),
     Key("recorder", "max_file_mb", float, 64.0, "MiB", "rotate the .tlog at this size", 0.01, 100_000),
     Key("recorder", "max_files", int, 50, "files", "oldest .tlog files beyond this count are deleted (0 = keep all)",
         0, 100_000),

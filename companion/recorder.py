@@ -2,19 +2,46 @@
 
 Format (MAVProxy/pymavlink telemetry log): for each packet, 8 bytes big-endian UNIX time in
 microseconds (the receive or send time), then the raw packet as on the wire. Files are named
-``companion-YYYYmmdd-HHMMSS-NNN.tlog`` in the configured folder and rotated at ``max_bytes``; the
+``companion-YYYYmmdd-HHMMSS-NNN.tlog`` in the configured folder (:func:`record_folder`: ``auto`` is
+systemd's state folder, otherwise a folder given explicitly) and rotated at ``max_bytes``; the
 oldest files beyond ``max_files`` are deleted. :meth:`Recorder.flush` is called at least once a second
 by the service (and on close), so a crash loses at most about a second.
 """
 
 from __future__ import annotations
 
+import os
 import struct
 import time
+from collections.abc import Mapping
 from pathlib import Path
 from typing import BinaryIO
 
 _HDR = struct.Struct(">Q")
+
+
+class RecordFolderError(ValueError):
+    """``recorder.folder`` names no folder this run can use."""
+
+
+def record_folder(setting: str, env: Mapping[str, str] = os.environ) -> Path:
+    """The flight-record folder of ``recorder.folder``: ``auto`` = ``$STATE_DIRECTORY`` (its first entry;
+    systemd's ``StateDirectory=companion`` sets it to /var/lib/companion), else the folder given. ``auto``
+    outside systemd and an empty setting are errors: a record never lands silently in the current folder
+    (a developer's source checkout)."""
+    text = setting.strip()
+    if text == "auto":
+        state = env.get("STATE_DIRECTORY", "").split(":")[0].strip()
+        if state:
+            return Path(state)
+        raise RecordFolderError(
+            "recorder.folder = 'auto' is $STATE_DIRECTORY, which systemd sets for the service "
+            "(StateDirectory=companion: /var/lib/companion) and nothing else does; outside systemd give the "
+            "folder (--record-dir DIR or [recorder] folder) or do not record (--no-record)"
+        )
+    if not text:
+        raise RecordFolderError("recorder.folder = '': expected 'auto' or a folder (or --no-record)")
+    return Path(text).expanduser()
 
 
 class Recorder:

@@ -2,7 +2,8 @@
 
 Flags override the config file; with no config file at all the defaults work against an autopilot
 that streams (or is asked for) IMU, attitude and GPS over MAVLink, e.g.
-``companion run --autopilot udpin:127.0.0.1:14550``.
+``companion run --autopilot udpin:127.0.0.1:14550 --record-dir DIR`` (under systemd the flight record
+goes to $STATE_DIRECTORY without ``--record-dir``; elsewhere a folder or ``--no-record`` is needed).
 """
 
 from __future__ import annotations
@@ -20,7 +21,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--gcs", metavar="URL", help="ground-station link (routed both ways)")
     parser.add_argument("--imu", metavar="SOURCE", help="mavlink (default) or mti:DEV[:BAUD]")
     parser.add_argument("--gps", metavar="SOURCE", help="mavlink (default), novatel:DEV[:BAUD] or nmea:DEV[:BAUD]")
-    parser.add_argument("--record-dir", metavar="DIR", help="flight-recorder folder (recorder.folder)")
+    parser.add_argument("--record-dir", metavar="DIR",
+                        help="flight-recorder folder (recorder.folder; default auto = $STATE_DIRECTORY, which "
+                             "systemd sets; elsewhere this or --no-record is needed)")
     parser.add_argument("--no-record", action="store_true", help="do not write a .tlog")
     parser.add_argument("--set", metavar="KEY=VALUE", action="append", default=[],
                         help="override one config key, e.g. --set output.rate_hz=50 (repeatable)")
@@ -58,16 +61,21 @@ def run(args: argparse.Namespace) -> int:
         log.debug("blas_threads", libraries=limited)
 
     from companion.notify import Notifier
-    from companion.recorder import Recorder
+    from companion.recorder import Recorder, RecordFolderError, record_folder
     from companion.service import Service
 
     recorder = None
     if cfg["recorder.enabled"]:
         try:
-            recorder = Recorder(cfg["recorder.folder"], int(cfg["recorder.max_file_mb"] * (1 << 20)),
-                                int(cfg["recorder.max_files"]))
+            folder = record_folder(str(cfg["recorder.folder"]))
+        except RecordFolderError as exc:
+            print(f"companion run: {exc}", file=sys.stderr)
+            return 2
+        cfg.set("recorder.folder", str(folder), notify=False)  # the service keeps .reset_counter next to it
+        try:
+            recorder = Recorder(folder, int(cfg["recorder.max_file_mb"] * (1 << 20)), int(cfg["recorder.max_files"]))
         except OSError as exc:
-            print(f"companion run: cannot write the flight record in {cfg['recorder.folder']}: {exc}", file=sys.stderr)
+            print(f"companion run: cannot write the flight record in {folder}: {exc}", file=sys.stderr)
             return 2
         log.info("recorder", path=str(recorder.path))
     notifier = Notifier()

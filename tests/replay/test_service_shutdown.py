@@ -1,4 +1,5 @@
-"""`companion run` as a real process: no config file, SIGTERM within 2 s, a .tlog pymavlink reads, sd_notify."""
+"""`companion run` as a real process: no config file, SIGTERM within 2 s, a .tlog pymavlink reads (in
+$STATE_DIRECTORY, as under systemd), sd_notify."""
 
 from __future__ import annotations
 
@@ -33,12 +34,15 @@ class TestProcess:
         nsock = socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM)
         nsock.bind(notify_path)
         nsock.setblocking(False)
-        env = dict(os.environ, NOTIFY_SOCKET=notify_path, COMPANION_LOG_FORMAT="json")
-        rec = tmp_path / "rec"
+        rec = tmp_path / "rec"  # as systemd's StateDirectory=: the default recorder.folder = auto finds it
+        rec.mkdir()
+        cwd = tmp_path / "cwd"
+        cwd.mkdir()
+        env = dict(os.environ, NOTIFY_SOCKET=notify_path, COMPANION_LOG_FORMAT="json", STATE_DIRECTORY=str(rec))
         logf = (tmp_path / "service.log").open("wb")
         proc = subprocess.Popen(
-            [*entry_point("companion"), "run", "--autopilot", f"udpin:127.0.0.1:{port}", "--record-dir", str(rec)],
-            stdout=logf, stderr=subprocess.STDOUT, env=env,
+            [*entry_point("companion"), "run", "--autopilot", f"udpin:127.0.0.1:{port}"],
+            stdout=logf, stderr=subprocess.STDOUT, env=env, cwd=cwd,
         )
         try:
             peer = Peer()
@@ -76,7 +80,8 @@ class TestProcess:
         assert elapsed < 2.0
         assert b"READY=1" in notes and b"WATCHDOG=1" in notes and b"STOPPING=1" in notes
         tlogs = sorted(rec.glob("*.tlog"))
-        assert tlogs
+        assert tlogs and (rec / ".reset_counter").is_file()
+        assert list(cwd.iterdir()) == []  # nothing in the folder it was started from
         log = mavutil.mavlink_connection(str(tlogs[0]))
         kinds: dict[str, int] = {}
         stamps = []

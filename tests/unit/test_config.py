@@ -145,6 +145,29 @@ class TestCli:
         assert companion_main(["run", "--imu", "gyro:/dev/x", "--no-record"]) == 2
         assert "inputs.imu" in capsys.readouterr().err
 
+    def test_run_never_records_into_the_current_folder(
+        self, tmp_path: Path, monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str]
+    ) -> None:
+        """Outside systemd (no $STATE_DIRECTORY) the default recorder.folder = auto is refused with what to
+        do, before anything is opened, and nothing is written into the current folder."""
+        monkeypatch.delenv("STATE_DIRECTORY", raising=False)
+        monkeypatch.chdir(tmp_path)
+        assert companion_main(["run", "--autopilot", "udpin:127.0.0.1:0"]) == 2
+        err = capsys.readouterr().err
+        assert "STATE_DIRECTORY" in err and "--record-dir" in err and "--no-record" in err
+        assert list(tmp_path.iterdir()) == []
+
+    def test_record_folder(self) -> None:
+        """auto = the first entry of $STATE_DIRECTORY; an explicit folder is taken as given; '' is an error."""
+        from companion.recorder import RecordFolderError, record_folder
+
+        assert record_folder("auto", {"STATE_DIRECTORY": "/var/lib/companion:/var/lib/other"}) == Path(
+            "/var/lib/companion")
+        assert record_folder("/srv/rec", {"STATE_DIRECTORY": "/var/lib/companion"}) == Path("/srv/rec")
+        for setting, env in (("auto", {}), ("auto", {"STATE_DIRECTORY": ""}), ("  ", {"STATE_DIRECTORY": "/x"})):
+            with pytest.raises(RecordFolderError):
+                record_folder(setting, env)
+
     def test_run_refuses_scheme_typo(self, capsys: pytest.CaptureFixture[str]) -> None:
         """`companion run --autopilot udpn:...` exits 2 at once instead of retrying a serial device for ever."""
         assert companion_main(["run", "--autopilot", "udpn:127.0.0.1:14598", "--no-record"]) == 2
