@@ -50,6 +50,27 @@ def parse_window(text: str) -> tuple[int, int]:
     return lo, hi
 
 
+def window_vs_data(window_us: tuple[int, int], imu_t_us: IntArray) -> tuple[bool, str] | None:
+    """None when ``--window`` lies within the IMU data; else (fatal, message with the log's IMU span):
+    fatal when no sample is in it, a warning when it is clamped to the data."""
+    if not len(imu_t_us):
+        return True, "the log has no IMU samples"
+    t0, t1 = int(imu_t_us[0]), int(imu_t_us[-1])
+    lo, hi = window_us
+    shown = f"{_secs(lo)}:{_secs(hi)}"
+    span = f"the IMU data of this log spans {t0 / 1e6:.2f}-{t1 / 1e6:.2f} s on the log clock"
+    if hi <= t0 or lo > t1:
+        return True, f"--window {shown} holds no IMU sample: {span}"
+    if (lo < t0 and abs(lo) < 2**62) or (t1 < hi < 2**62):  # an open end (START: or :END) is no mistake
+        a, b = max(lo, t0), min(hi, t1)
+        return False, f"--window {shown} reaches past the data ({span}): analysing {a / 1e6:.2f}-{b / 1e6:.2f} s"
+    return None
+
+
+def _secs(t_us: int) -> str:
+    return "" if abs(t_us) >= 2**62 else f"{t_us / 1e6:g}"
+
+
 def longest_gap_free(t_us: IntArray) -> tuple[slice, float, int]:
     """(slice of the longest evenly sampled stretch, rate in Hz, number of gaps found)."""
     if len(t_us) < 3:
@@ -174,7 +195,14 @@ def run(args: argparse.Namespace) -> int:
         print(f"companion allan: {exc}", file=sys.stderr)
         return 2
     how = "--window"
-    if window is None and log.static_window_us is not None:
+    if window is not None:
+        problem = window_vs_data(window, log.imu_t_us)
+        if problem is not None:
+            fatal, text = problem
+            print(f"companion allan: {text}" if fatal else f"warning: {text}", file=sys.stderr)
+            if fatal:
+                return 2
+    elif log.static_window_us is not None:
         window, how = log.static_window_us, "the known static window of this log"
     t_us, acc, gyro = log.imu_arrays(window)
     sl, rate_hz, n_gaps = longest_gap_free(t_us)

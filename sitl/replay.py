@@ -599,6 +599,10 @@ def run(args: argparse.Namespace) -> int:
     print()
     for k, p in paths.items():
         print(f"{k}: {p}")
-    bad = res.score.nonfinite or res.score.n_estimates == 0
+    empty = [i for i, o in enumerate(res.score.outages, 1) if not math.isfinite(o.h_rms_m)]
+    if empty:
+        print(f"sitl replay: no estimate inside outage {', '.join(map(str, empty))}: nothing to score there",
+              file=sys.stderr)
+    bad = res.score.nonfinite or res.score.n_estimates == 0 or empty
     return exit_code or (1 if bad else 0)
 

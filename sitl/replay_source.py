@@ -220,6 +220,7 @@ def from_log(
         first = next(g for g in gnss if g.fix_type >= FixType.FIX_3D)
         origin = Origin.from_deg(first.lat_deg, first.lon_deg, first.alt_m)
     windows_us = [(int(s * 1e6), int((s + d) * 1e6)) for s, d in outages_s]
+    check_outages_inside(windows_us, (imu[0].t_us, imu[-1].t_us), Path(path).name)
     ref = reference_from_gnss(gnss, origin, conv)
     jammed = jam_reports(gnss, windows_us, seed=seed)
     return ReplayInput(
@@ -234,6 +235,19 @@ def from_log(
         gnss_input_ned_m=_gnss_as_ned(origin, jammed, conv),
         gnss_truth=gnss,
     )
+
+
+def check_outages_inside(windows_us: list[tuple[int, int]], span_us: tuple[int, int], name: str) -> None:
+    """ValueError, with the data's span on the log clock, for a window not wholly inside it: a cut past
+    the record's end (or before its start) has nothing to score and would give a row of NaN."""
+    a0, b0 = span_us
+    for a, b in windows_us:
+        if a < a0 or b > b0:
+            raise ValueError(
+                f"--outage {a / 1e6:g}:{(b - a) / 1e6:g} ({a / 1e6:g}-{b / 1e6:g} s on the log clock) is not inside "
+                f"the data replayed from {name}: {a0 / 1e6:.2f}-{b0 / 1e6:.2f} s on the log clock; choose START >= "
+                f"{a0 / 1e6:.2f} and START + DURATION <= {b0 / 1e6:.2f}"
+            )
 
 
 def reference_from_gnss(gnss: list[GnssGeodetic], origin: Origin, conv: Convention) -> Reference:

@@ -213,6 +213,19 @@ class TestCli:
         assert allan_cli.run(_parse([str(tmp_path / "missing.bin")])) == 2
         assert "START < END" in capsys.readouterr().err
 
+    def test_window_outside_the_data(self, tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+        """A --window wholly outside the recording is refused with the log's span; one reaching past it is
+        clamped with a warning that says so (the recording here spans 0-119.99 s)."""
+        path = _static_csv(tmp_path, seconds=120.0)
+        assert allan_cli.run(_parse([str(path), "--window", "200:300"])) == 2
+        err = capsys.readouterr().err
+        assert "--window 200:300 holds no IMU sample" in err and "0.00-119.99 s on the log clock" in err
+        assert allan_cli.run(_parse([str(path), "--channels", "gyro", "--window", "60:300"])) == 0
+        err = capsys.readouterr().err
+        assert "warning: --window 60:300 reaches past the data" in err and "analysing 60.00-119.99 s" in err
+        assert allan_cli.run(_parse([str(path), "--channels", "gyro", "--window", "60:"])) == 0
+        assert "reaches past" not in capsys.readouterr().err  # an open end is not a mistake
+
     def test_holes_use_longest_stretch(self) -> None:
         """A hole splits the record; the longest evenly sampled stretch is used."""
         t = np.concatenate([np.arange(100) * 10_000, 5_000_000 + np.arange(300) * 10_000])

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import math
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -10,7 +11,7 @@ import pytest
 from estimator.geodesy import Origin
 from estimator.types import AttitudeSample, FixType, GnssGeodetic, ImuSample
 from sitl.replay import _mav, build_timeline, gps_raw_int
-from sitl.replay_source import Reference, ReplayInput, jam_reports, parse_outage
+from sitl.replay_source import Reference, ReplayInput, check_outages_inside, jam_reports, parse_outage
 from sitl.scoring import Estimates, score, table
 
 
@@ -51,6 +52,23 @@ class TestJamReports:
         for bad in ("120", "a:b", "10:-5", "nan:3"):
             with pytest.raises(ValueError, match="--outage"):
                 parse_outage(bad)
+
+    def test_outage_outside_the_data_is_refused(self, tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+        """`sitl replay LOG --outage 300:30` on a record whose data ends at 215 s exits 2 with the data's span
+        on the log clock (it used to exit 0 with a row of NaN); a window inside it is still accepted."""
+        from companion.logsource import flightlog_dir
+        from sitl.cli import main
+
+        log = flightlog_dir() / "tlog" / "ardupilot-copter-quad-ac33dev-2015-log171.tlog"
+        assert main(["replay", str(log), "--offline", "--outage", "300:30", "--out", str(tmp_path)]) == 2
+        err = capsys.readouterr().err
+        assert "--outage 300:30 (300-330 s on the log clock) is not inside" in err
+        assert "84.01-215.00 s on the log clock" in err
+        assert list(tmp_path.iterdir()) == []  # refused before anything ran
+        check_outages_inside([(130_000_000, 145_000_000)], (84_010_000, 215_000_000), "log")
+        for window in ((80_000_000, 90_000_000), (210_000_000, 216_000_000)):
+            with pytest.raises(ValueError, match="not inside"):
+                check_outages_inside([window], (84_010_000, 215_000_000), "log")
 
 
 class TestAutopilotEncoding:
