@@ -398,8 +398,10 @@ def finish(proto: ScriptedAutopilot, player: Player, faults: Any = None, **extra
         extra["faults"] = faults.describe()
         if faults.transport is not None:
             extra["link_faults"] = dataclasses.asdict(faults.transport.stats)
-    lat = np.array([r - player.sent_at[t] for t, r in zip(est.t_us.tolist(), est.rx_wall_s.tolist(), strict=True)
-                    if t in player.sent_at])
+    lat = None
+    if extra.get("mode") != "offline":  # offline, send and receive share one virtual instant: nothing to measure
+        lat = np.array([r - player.sent_at[t] for t, r in zip(est.t_us.tolist(), est.rx_wall_s.tolist(), strict=True)
+                        if t in player.sent_at])
     sc = score(proto.inp, est, latencies_s=lat, statustext=texts)
     sc.extra["source_set_changes"] = proto.state.source_set_changes
     sc.extra["interval_requests"] = {str(k): v for k, v in proto.state.interval_requests.items()}

@@ -186,7 +186,7 @@ def table(s: Score) -> str:
         f"| output rate (sensor time) | {s.output_rate_hz:.1f} Hz |",
         f"| largest output gap | {s.max_gap_s:.3f} s |",
         f"| normal-period error H / V rms | {s.normal_h_rms_m:.2f} / {s.normal_v_rms_m:.2f} m |",
-        f"| input-to-output latency p50 / p99 | {s.latency_p50_ms:.2f} / {s.latency_p99_ms:.2f} ms |",
+        _latency_row(s),
         f"| reset_counter changes | {s.reset_counter_changes} |",
         f"| non-finite estimates | {s.nonfinite} |",
         f"| estimates outside the autopilot time base | {s.out_of_time_base} |",
@@ -195,6 +195,15 @@ def table(s: Score) -> str:
     for text in s.statustext[:20]:
         lines.append(f"|  | {text} |")
     return "\n".join(lines)
+
+
+def _latency_row(s: Score) -> str:
+    name = "| input-to-output latency p50 / p99 (wall clock) |"
+    if math.isfinite(s.latency_p50_ms):
+        return f"{name} {s.latency_p50_ms:.2f} / {s.latency_p99_ms:.2f} ms |"
+    if s.extra.get("mode") == "offline":
+        return f"{name} not measured: an offline replay has no wall clock (use --spawn) |"
+    return f"{name} not measured |"
 
 
 def write_csv(path: Path, inp: ReplayInput, est: Estimates) -> None:

@@ -114,3 +114,17 @@ def test_online_and_offline_give_the_same_estimates(replay: ReplayResult) -> Non
     # which the offline core has not): the same changes at the same estimates, from different bases
     on_rc, off_rc = replay.estimates.reset_counter, off.estimates.reset_counter
     assert np.array_equal((on_rc - on_rc[0]) % 256, (off_rc - off_rc[0]) % 256)
+
+
+def test_latency_is_measured_online_only(replay: ReplayResult) -> None:
+    """Online the wall-clock latency is a figure; offline (one virtual clock for both ends) the table says it
+    is not measured instead of printing 0.00 / 0.00 ms."""
+    from sitl.offline import run_offline
+    from sitl.scoring import table
+
+    assert 0.0 < replay.score.latency_p50_ms <= replay.score.latency_p99_ms  # measured (its size depends on load)
+    assert "input-to-output latency p50 / p99 (wall clock) | " in table(replay.score)
+    off = run_offline(replay.inp).score
+    assert math.isnan(off.latency_p50_ms) and math.isnan(off.latency_p99_ms)
+    text = table(off)
+    assert "not measured: an offline replay has no wall clock" in text and "0.00 / 0.00 ms" not in text
