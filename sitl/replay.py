@@ -308,7 +308,7 @@ class LiveStatus:
             in_out = next(((a, b) for a, b in self.inp.outages if a <= m.usec < b), None)
             jam = f"jammed {(m.usec - in_out[0]) / 1e6:5.1f} s" if in_out else "GNSS ok       "
             self._print(
-                f"t={m.usec / 1e6:6.1f} s  mode={self.mode:<9} {jam}  sigma_h={sigma:5.2f} m  "
+                f"sensor t={m.usec / 1e6:6.1f} s  mode={self.mode:<9} {jam}  sigma_h={sigma:5.2f} m  "
                 f"error_h={err:6.2f} m  reset={m.reset_counter}",
                 newline=not self.tty,
             )
@@ -382,7 +382,7 @@ class Player:
     def progress(self, bar: bool = False) -> str:
         """A progress line, or with ``bar`` a bar for a terminal (redrawn in place)."""
         frac = self.i / len(self.timeline)
-        text = f"{100.0 * frac:5.1f}% ({(self.proto.now_us - self.t_start) / 1e6:.0f} s sensor time)"
+        text = f"{100.0 * frac:5.1f}% (sensor clock {self.proto.now_us / 1e6:.0f} s)"
         if bar:
             n = int(round(30 * frac))
             return f"\rreplay {self.proto.inp.name} [{'#' * n}{'.' * (30 - n)}] {text}"

@@ -19,6 +19,11 @@ from estimator.types import FloatArray
 from sitl.replay_source import ReplayInput
 
 
+# The one time axis of the replay's outputs: outage windows, estimate stamps, the figure, the live view.
+SENSOR_CLOCK = "sensor clock (the autopilot's time base: t_us / 1e6; a log's own clock; a scenario's flight time "\
+    "+ its start_time_s)"
+
+
 @dataclass(slots=True)
 class Estimates:
     """The service's estimates in arrival order (VISION_POSITION_ESTIMATE / ODOMETRY positions)."""
@@ -67,6 +72,7 @@ class Score:
     out_of_time_base: int
     statustext: list[str]
     extra: dict[str, Any] = field(default_factory=dict)
+    clock: str = SENSOR_CLOCK  # the time axis of every time in the score (outage start_s, gaps)
 
     def to_json(self) -> str:
         return json.dumps(asdict(self), indent=2, default=float, allow_nan=True)
@@ -167,9 +173,9 @@ def score(
 def table(s: Score) -> str:
     """The score as a Markdown table (one row per outage, then the run's figures)."""
     lines = [
-        f"Replay of `{s.source}` (reference: {s.reference})",
+        f"Replay of `{s.source}` (reference: {s.reference}); times on the {s.clock}",
         "",
-        "| outage | start s | dur s | H rms m | H max m | H end m | V rms m | V max m | V end m "
+        "| outage | start s (sensor clock) | dur s | H rms m | H max m | H end m | V rms m | V max m | V end m "
         "| max gap s | reconverge s |",
         "|---|---|---|---|---|---|---|---|---|---|---|",
     ]
@@ -248,7 +254,7 @@ def figure(path: Path, inp: ReplayInput, est: Estimates, title: str = "") -> Pat
     if len(est.pos_sigma_m):
         axes[3].plot(et, 3 * est.pos_sigma_m, "--", color="tab:gray", lw=0.8, label="3 sigma (reported)")
     axes[3].set_ylabel("error (m)")
-    axes[3].set_xlabel("time (s, autopilot clock)")
+    axes[3].set_xlabel("time (s, sensor clock: the autopilot's time base)")
     for ax in axes:
         for a, b in inp.outages:
             ax.axvspan((a - t0) / 1e6, (b - t0) / 1e6, color="0.85", zorder=0)

@@ -9,7 +9,9 @@ autopilot time base):
 - ``ahrs.csv``: t_us, q_w/x/y/z (q_ned_from_body);
 - ``gnss.csv``: t_us, lat_deg, lon_deg, alt_m, vel_n/e/d_mps, fix_type, hdop, vdop, h_acc_m, v_acc_m,
   vel_acc_mps, num_sats, age_s (what the receiver reported; silent epochs are absent);
-- ``outages.csv``: start_us, end_us (GNSS denied in [start, end));
+- ``outages.csv``: start_us, end_us (GNSS denied in [start, end)), on the same sensor clock: a scenario's
+  ``start_s`` is flight time, so ``start_s = 60`` with the default ``start_time_s = 10`` is 70 000 000 here,
+  and 70.0 s in ``sitl replay``'s score;
 - ``flight.npz``: the same arrays plus the origin, and ``meta.json`` (scenario, seed, origin, counts).
 """
 
@@ -86,6 +88,11 @@ def _write_csv(path: Path, header: list[str], columns: list[object]) -> None:
             fh.write(",".join(parts) + "\n")
 
 
+def clock_note(start_time_s: float) -> str:
+    """How a scenario's flight time (its [[outages]] start_s) maps onto the sensor clock every output uses."""
+    return f"= the scenario's flight time + start_time_s {start_time_s:g} s"
+
+
 def write_flight(flight: object, out: Path) -> dict[str, int]:
     """Write the CSV/NPZ/JSON files of a flight into ``out``; returns row counts."""
     import numpy as np
@@ -127,6 +134,10 @@ def write_flight(flight: object, out: Path) -> dict[str, int]:
         "imu_rate_hz": sc.imu.rate_hz,
         "gnss_rate_hz": sc.gnss.rate_hz,
         "imu_convention": "instantaneous specific force and rate at t_us, body FRD",
+        "time_axis": f"every t_us, start_us and end_us is on the sensor clock (the autopilot's boot time, "
+                     f"{clock_note(sc.start_time_s)})",
+        "start_time_s": sc.start_time_s,
+        "outages_s": [[a / 1e6, b / 1e6] for a, b in flight.outages],
         "counts": counts,
     }
     (out / "meta.json").write_text(json.dumps(meta, indent=2) + "\n", encoding="utf-8")
@@ -147,7 +158,8 @@ def run(args: argparse.Namespace) -> int:
     flight = simulate(sc, args.seed)
     out = args.out if args.out is not None else default_out(sc.name, flight.seed)
     counts = write_flight(flight, out)
-    outs = ", ".join(f"[{(a - flight.t0_us) / 1e6:g}, {(b - flight.t0_us) / 1e6:g}) s" for a, b in flight.outages)
+    outs = ", ".join(f"[{a / 1e6:g}, {b / 1e6:g})" for a, b in flight.outages)
+    outs = f"{outs} s on the sensor clock ({clock_note(sc.start_time_s)})" if outs else "none"
     print(f"{sc.name} seed {flight.seed}: {sc.duration_s:g} s, " + ", ".join(f"{v} {k}" for k, v in counts.items())
-          + f"; outages {outs or 'none'}; written to {out}")
+          + f"; outages {outs}; written to {out}")
     return 0

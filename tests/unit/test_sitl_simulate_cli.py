@@ -36,6 +36,26 @@ class TestSimulateCommand:
         assert float(npz["imu_acc_body_mps2"][0, 0]) == pytest.approx(float(rows[1][1]))
         assert np.all(npz["gnss_fix_type"][(npz["gnss_t_us"] >= 70_000_000) & (npz["gnss_t_us"] < 100_000_000)] == 1)
 
+    def test_one_time_axis_for_outages(self, tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+        """The scenario's outage (start_s 60 of flight time, start_time_s 10) is 70 s wherever it is printed:
+        simulate's line, outages.csv, meta.json and the replay score, each saying it is the sensor clock."""
+        from sitl.replay_source import from_scenario
+        from sitl.scoring import Estimates, score, table
+
+        out = tmp_path / "flight"
+        assert main(["simulate", "ardupilot-cruise-jam30", "--out", str(out)]) == 0
+        line = capsys.readouterr().out
+        assert "outages [70, 100) s on the sensor clock (= the scenario's flight time + start_time_s 10 s)" in line
+        with (out / "outages.csv").open(encoding="utf-8") as fh:
+            start_us, end_us = (int(v) for v in list(csv.reader(fh))[1])
+        meta = json.loads((out / "meta.json").read_text(encoding="utf-8"))
+        assert meta["outages_s"] == [[start_us / 1e6, end_us / 1e6]] == [[70.0, 100.0]]
+        assert "sensor clock" in meta["time_axis"]
+        sc = score(from_scenario("ardupilot-cruise-jam30", seed=1), Estimates.empty())
+        assert [(o.start_s, o.duration_s) for o in sc.outages] == [(70.0, 30.0)]
+        assert "sensor clock" in sc.clock and "| start s (sensor clock) |" in table(sc)
+        assert "| 1 | 70.0 | 30.0 |" in table(sc)
+
     def test_out_defaults_to_a_documented_folder(
         self, tmp_path: Path, monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str]
     ) -> None:
