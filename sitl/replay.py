@@ -247,22 +247,42 @@ def collect_estimates(received: list[Received]) -> tuple[Estimates, list[str]]:
     return est, statustexts(received)
 
 
+class StatusTextJoiner:
+    """Joins the chunks of a long STATUSTEXT (MAVLink 2: the same non-zero ``id``, ``chunk_seq`` 0, 1, ...)
+    back into one text. :meth:`feed` returns the (severity, text) completed by a message: a chunk shorter
+    than 50 characters ends its text, a new text from the same component ends the one before;
+    :meth:`flush` returns what is still open (a text whose last chunk was exactly 50 characters)."""
+
+    CHUNK_CHARS = 50
+
+    def __init__(self) -> None:
+        self._open: dict[int, tuple[int, int, str]] = {}  # component -> (id, severity, text so far)
+
+    def feed(self, m: Any) -> list[tuple[int, str]]:
+        comp, text_id = m.get_srcComponent(), int(getattr(m, "id", 0))
+        done: list[tuple[int, str]] = []
+        held = self._open.pop(comp, None)
+        if held is not None and (held[0] != text_id or getattr(m, "chunk_seq", 0) == 0):
+            done.append(held[1:])  # a new text: the open one gets no more chunks
+            held = None
+        severity, text = (held[1], held[2] + m.text) if held is not None else (int(m.severity), m.text)
+        if text_id and len(m.text) >= self.CHUNK_CHARS:
+            self._open[comp] = (text_id, severity, text)  # more may follow
+        else:
+            done.append((severity, text))
+        return done
+
+    def flush(self) -> list[tuple[int, str]]:
+        texts = [held[1:] for held in self._open.values()]
+        self._open.clear()
+        return texts
+
+
 def statustexts(received: list[Received]) -> list[str]:
-    """STATUSTEXT messages, with the chunks of a long text (same non-zero ``id``) joined again."""
-    texts: list[str] = []
-    open_ids: dict[tuple[int, int], int] = {}
-    for r in received:
-        m = r.msg
-        if m.get_type() != "STATUSTEXT":
-            continue
-        key = (m.get_srcComponent(), int(getattr(m, "id", 0)))
-        if key[1] and key in open_ids and getattr(m, "chunk_seq", 0) > 0:
-            texts[open_ids[key]] += m.text
-            continue
-        if key[1]:
-            open_ids[key] = len(texts)
-        texts.append(f"{m.severity}: {m.text}")
-    return texts
+    """STATUSTEXT messages as "severity: text", the chunks of a long text (same non-zero ``id``) joined."""
+    joiner = StatusTextJoiner()
+    texts = [t for r in received if r.msg.get_type() == "STATUSTEXT" for t in joiner.feed(r.msg)]
+    return [f"{sev}: {text}" for sev, text in texts + joiner.flush()]
 
 
 @dataclass(slots=True)
@@ -292,6 +312,7 @@ class LiveStatus:
         self.mode = "waiting"
         self.last_print = 0.0
         self.outage_start_us: int | None = None
+        self.joiner = StatusTextJoiner()
 
     def on_rx(self, r: Received) -> None:
         m = r.msg
@@ -299,7 +320,8 @@ class LiveStatus:
         if t == "NAMED_VALUE_FLOAT" and m.name.lower().startswith("mode"):
             self.mode = {0: "normal", 1: "outage", 2: "aligning", 3: "recovering"}.get(int(m.value), str(m.value))
         elif t == "STATUSTEXT":
-            self._print(f"[service] {m.text}", newline=True)
+            for _sev, text in self.joiner.feed(m):  # a long text arrives in 50-character chunks: one line
+                self._print(f"[service] {text}", newline=True)
         elif t == "VISION_POSITION_ESTIMATE" and r.wall_s - self.last_print > (0.2 if self.tty else 5.0):
             self.last_print = r.wall_s
             ref = self.inp.reference.pos_at(np.array([m.usec]))[0]
@@ -321,6 +343,8 @@ class LiveStatus:
         self.stream.flush()
 
     def done(self) -> None:
+        for _sev, text in self.joiner.flush():
+            self._print(f"[service] {text}", newline=True)
         if self.tty:
             self.stream.write("\n")
 
@@ -527,7 +551,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--seed", type=int, default=1, help="simulation / jamming seed")
     parser.add_argument("--autopilot", choices=["ardupilot", "px4"], default=None,
                         help="autopilot the scripted side pretends to be (scenarios; default ardupilot)")
-    parser.add_argument("--out", type=Path, default=Path("out/replay"), help="folder for JSON, CSV, PNG, tlog")
+    parser.add_argument("--out", type=Path, default=Path("out/replay"),
+                        help="folder for the JSON score, CSV, PNG and tlog (and, with --spawn, the service's "
+                             "flight record in OUT/record); default out/replay in the current folder")
     parser.add_argument("--no-plot", action="store_true", help="skip the figure")
     parser.add_argument("--live", action="store_true", help="show a live status line")
     parser.add_argument("--service-arg", action="append", default=[], help="extra argument for a spawned service")

@@ -18,7 +18,6 @@ import numpy as np
 from estimator.types import FloatArray
 from sitl.replay_source import ReplayInput
 
-
 # The one time axis of the replay's outputs: outage windows, estimate stamps, the figure, the live view.
 SENSOR_CLOCK = "sensor clock (the autopilot's time base: t_us / 1e6; a log's own clock; a scenario's flight time "\
     "+ its start_time_s)"

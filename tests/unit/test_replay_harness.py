@@ -10,7 +10,7 @@ import pytest
 
 from estimator.geodesy import Origin
 from estimator.types import AttitudeSample, FixType, GnssGeodetic, ImuSample
-from sitl.replay import _mav, build_timeline, gps_raw_int
+from sitl.replay import Received, _mav, build_timeline, gps_raw_int
 from sitl.replay_source import Reference, ReplayInput, check_outages_inside, jam_reports, parse_outage
 from sitl.scoring import Estimates, score, table
 
@@ -146,3 +146,67 @@ class TestScoring:
         s = score(inp, Estimates(t, pos, np.zeros(3), np.zeros(3, np.int64), np.zeros(3)))
         assert s.nonfinite == 1
         assert s.out_of_time_base == 1
+
+
+class TestStatusTextAndCli:
+    """What the service says reaches the live view as one line per text; the command line says its defaults."""
+
+    @staticmethod
+    def _received(texts: list[str]) -> list[Received]:
+        """The service's own encoder (50-character chunks sharing an id), packed and parsed as on the wire."""
+        from companion.mavio import Encoder
+
+        enc, rx = Encoder(1, 197), _mav()
+        out: list[Received] = []
+        for text in texts:
+            for msg in enc.statustext(4, text):
+                out += [Received(0.0, m) for m in rx.parse_buffer(enc.pack(msg)) or []]
+        return out
+
+    def test_live_view_joins_chunks(self) -> None:
+        """A 120-character text (3 chunks) is one live line; so is a 100-character one (no short last chunk),
+        printed at the latest when the next text starts or the run ends."""
+        import io
+
+        from sitl.replay import LiveStatus, statustexts
+
+        long_text, even_text = "GNSS outage: " + "x" * 107, "y" * 100
+        received = self._received([long_text, "short one", even_text])
+        assert len(received) == 6
+        stream = io.StringIO()
+        live = LiveStatus(from_scenario_stub(), stream=stream)
+        for r in received:
+            live.on_rx(r)
+        live.done()
+        assert stream.getvalue().splitlines() == [f"[service] {long_text}", "[service] short one",
+                                                  f"[service] {even_text}"]
+        assert statustexts(received) == [f"4: {long_text}", "4: short one", f"4: {even_text}"]
+
+    def test_help_states_the_default_output_folder(self, capsys: pytest.CaptureFixture[str]) -> None:
+        """`sitl replay --help` says where the files go without --out."""
+        from sitl.cli import main
+
+        with pytest.raises(SystemExit):
+            main(["replay", "--help"])
+        assert "default out/replay" in " ".join(capsys.readouterr().out.split())
+
+    def test_replay_md_synopsis_lists_every_option(self) -> None:
+        """Every option of `sitl replay` appears in docs/replay.md's synopsis block (--fault was missing)."""
+        import argparse
+        import re
+
+        from sitl.replay import add_arguments
+
+        doc = (Path(__file__).resolve().parents[2] / "docs" / "replay.md").read_text(encoding="utf-8")
+        synopsis = doc.split("```", 2)[1]
+        parser = argparse.ArgumentParser()
+        add_arguments(parser)
+        options = {o for a in parser._actions for o in a.option_strings if o.startswith("--") and o != "--help"}
+        missing = {o for o in options if not re.search(re.escape(o) + r"\b", synopsis)}
+        assert not missing, f"docs/replay.md synopsis lacks {sorted(missing)}"
+
+
+def from_scenario_stub() -> ReplayInput:
+    """A ReplayInput with nothing in it: the live view needs one only for position lines."""
+    ref = Reference("gnss", np.zeros(1, np.int64), np.zeros((1, 3)), None)
+    return ReplayInput("stub", [], [], [], None, "ardupilot", ref, [])
