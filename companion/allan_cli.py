@@ -208,7 +208,10 @@ def run(args: argparse.Namespace) -> int:
     sl, rate_hz, n_gaps = longest_gap_free(t_us)
     t_us, acc, gyro = t_us[sl], acc[sl], gyro[sl]
     if len(t_us) < 16 or not math.isfinite(rate_hz):
-        print(f"companion allan: only {len(t_us)} evenly spaced IMU samples in the window", file=sys.stderr)
+        t_all = log.imu_t_us
+        span = f"{t_all[0] / 1e6:.2f}-{t_all[-1] / 1e6:.2f} s" if len(t_all) else "none"
+        print(f"companion allan: only {len(t_us)} evenly spaced IMU samples in the window (the log's IMU data: "
+              f"{span} on the log clock)", file=sys.stderr)
         return 2
     span = f"{t_us[0] / 1e6:.2f}-{t_us[-1] / 1e6:.2f} s"
     note = f"{log.path.name}: {len(t_us)} samples at {rate_hz:.2f} Hz, {span}"

@@ -225,6 +225,8 @@ class TestCli:
         assert "warning: --window 60:300 reaches past the data" in err and "analysing 60.00-119.99 s" in err
         assert allan_cli.run(_parse([str(path), "--channels", "gyro", "--window", "60:"])) == 0
         assert "reaches past" not in capsys.readouterr().err  # an open end is not a mistake
+        assert allan_cli.run(_parse([str(path), "--window", "50:50.05"])) == 2  # inside, but 5 samples
+        assert "(the log's IMU data: 0.00-119.99 s on the log clock)" in capsys.readouterr().err
 
     def test_holes_use_longest_stretch(self) -> None:
         """A hole splits the record; the longest evenly sampled stretch is used."""
