@@ -54,17 +54,8 @@ def run(args: argparse.Namespace) -> int:
     except ConfigError as exc:
         print(f"companion run: config error: {exc}", file=sys.stderr)
         return 2
-
-    log = setup_logging(cfg["log.level"], cfg["log.format"])
-    limited = limit_blas_threads()
-    if limited:
-        log.debug("blas_threads", libraries=limited)
-
-    from companion.notify import Notifier
     from companion.recorder import Recorder, RecordFolderError, record_folder
-    from companion.service import Service
 
-    recorder = None
     if cfg["recorder.enabled"]:
         try:
             folder = record_folder(str(cfg["recorder.folder"]))
@@ -72,6 +63,18 @@ def run(args: argparse.Namespace) -> int:
             print(f"companion run: {exc}", file=sys.stderr)
             return 2
         cfg.set("recorder.folder", str(folder), notify=False)  # the service keeps .reset_counter next to it
+
+    log = setup_logging(cfg["log.level"], cfg["log.format"])
+    limited = limit_blas_threads()
+    if limited:
+        log.debug("blas_threads", libraries=limited)
+
+    from companion.notify import Notifier
+    from companion.service import Service
+
+    recorder = None
+    if cfg["recorder.enabled"]:
+        folder = cfg["recorder.folder"]
         try:
             recorder = Recorder(folder, int(cfg["recorder.max_file_mb"] * (1 << 20)), int(cfg["recorder.max_files"]))
         except OSError as exc:
