@@ -301,7 +301,10 @@ SCHEMA: tuple[Key, ...] = (
     Key("ekf_source", "retries", int, 5, "", "retries of an unacknowledged or refused command", 0, 100),
     # --- recorder ----------------------------------------------------------------------------
     Key("recorder", "enabled", bool, True, "", "write every MAVLink message in and out to a .tlog"),
-    Key("recorder", "folder", str, "records", "", "folder of the .tlog files (created if missing)"),
+    Key("recorder", "folder", str, "auto", "",
+        "folder of the .tlog files (created if missing): auto = $STATE_DIRECTORY (systemd's StateDirectory, "
+        "/var/lib/companion); outside systemd `companion run` needs a folder here or --record-dir (or "
+        "--no-record), it never records into the current folder"),
     Key("recorder", "max_file_mb", float, 64.0, "MiB", "rotate the .tlog at this size", 0.01, 100_000),
     Key("recorder", "max_files", int, 50, "files", "oldest .tlog files beyond this count are deleted (0 = keep all)",
         0, 100_000),
@@ -464,7 +467,7 @@ def _cross_check(cfg: Config) -> None:
             try:
                 parse_url(cfg[key])
             except LinkError as exc:
-                raise ConfigError(f"{key} = {cfg[key]!r}: {exc}") from None
+                raise ConfigError(f"{key}: {exc}") from None  # the LinkError names the value
     parse_sysids(str(cfg["security.param_sysids"]))
     for key in ("security.gcs_signing_key_file", "security.autopilot_signing_key_file"):
         if cfg[key]:
@@ -476,10 +479,17 @@ def _cross_check(cfg: Config) -> None:
                 raise ConfigError(f"{key}: {exc}") from None
     for key, kinds in (("inputs.imu", ("mti",)), ("inputs.gps", ("novatel", "nmea"))):
         v = str(cfg[key])
-        kind, sep, dev = v.partition(":")
-        if v != "mavlink" and (kind not in kinds or not sep or not dev):
-            forms = ", ".join(k + ":DEV[:BAUD]" for k in kinds)
-            raise ConfigError(f"{key} = {v!r}: expected mavlink or {forms}")
+        if v == "mavlink":
+            continue
+        forms = "mavlink or " + ", ".join(k + ":DEV[:BAUD][,key=value...]" for k in kinds)
+        if v.partition(":")[0].strip().lower() not in kinds:
+            raise ConfigError(f"{key} = {v!r}: expected {forms}")
+        from companion.drivers.sources import SpecError, check_spec
+
+        try:
+            check_spec(v)
+        except SpecError as exc:
+            raise ConfigError(f"{key}: {exc} (accepted: {forms})") from None
 
 
 def parse_sysids(text: str) -> tuple[frozenset[int], bool]:
