@@ -243,8 +243,10 @@ SCHEMA: tuple[Key, ...] = (
         1, 1000, param="NAV_GATE_FAILS"),
     Key("outage", "recover_s", float, 5.0, "s", "consistent gated fixes needed before GNSS is trusted again",
         0, 600, param="NAV_RECOVER_S"),
-    Key("outage", "jump_after_s", float, 8.0, "s",
-        "good-quality fixes that keep failing the gate this long are taken with a position reset",
+    Key("outage", "jump_after_s", float, 30.0, "s",
+        "good-quality fixes that keep failing the gate and lie outside the growth bound (safety."
+        "return_n_sigma) this long are taken anyway with a position reset (a fallback: the bound decides "
+        "first)",
         0.5, 600, param="NAV_JUMP_S"),
     # --- outputs -----------------------------------------------------------------------------
     Key("output", "rate_hz", float, 30.0, "Hz", "estimate rate (sensor time), up to the IMU rate", 1, 1000,
@@ -258,6 +260,40 @@ SCHEMA: tuple[Key, ...] = (
     Key("output", "jump_reset_m", float, 1.0, "m",
         "a position step between two estimates that their velocities do not explain by more than this "
         "increments reset_counter", 0.1, 10000),
+    # --- safety net (GNSS outage integrity: companion/safety.py) ---------------------------
+    Key("safety", "enabled", bool, True, "",
+        "during a GNSS outage, send a covariance that grows at least as fast as the error can, and stop "
+        "vouching for the estimate past the limits below (docs/operations.md, 'Safety net')"),
+    Key("safety", "acc_residual_mps2", float, 0.04, "m/s^2",
+        "residual horizontal acceleration error (1-sigma: accelerometer bias left plus g x tilt error) of the "
+        "growth bound sigma_p0 + sigma_v0 t + 0.5 a t^2 the sent covariance is raised to", 0, 5,
+        param="NAV_ACC_RES"),
+    Key("safety", "max_outage_s", float, 120.0, "s", "stop vouching when an outage lasts longer than this",
+        1, 3600, param="NAV_MAX_OUT_S"),
+    Key("safety", "max_sigma_m", float, 100.0, "m",
+        "stop vouching when the growth bound exceeds this (ArduPilot cannot be told more than 100 m)",
+        1, 10000, param="NAV_MAX_SIGMA"),
+    Key("safety", "stop_action", str, "silence", "",
+        "how to stop vouching: silence (send no estimate: measured to make EKF3 fail safe) or inflate (keep "
+        "sending with the largest covariance: measured NOT to, docs/autopilot-setup.md)",
+        choices=("silence", "inflate")),
+    Key("safety", "return_n_sigma", float, 3.0, "",
+        "at GNSS return, a fix the gate refuses is taken at once (position reset) when it is within this many "
+        "growth-bound sigmas of the estimate", 1, 50),
+    Key("safety", "monitor", bool, True, "",
+        "compare the filter with an independent dead reckoning of the same IMU samples during an outage"),
+    Key("safety", "dr_pos_margin_m", float, 2.0, "m",
+        "filter vs dead reckoning: horizontal position disagreement allowed at the outage start", 0.1, 10000),
+    Key("safety", "dr_vel_margin_mps", float, 0.5, "m/s",
+        "filter vs dead reckoning: horizontal velocity disagreement allowed at the outage start", 0.01, 1000),
+    Key("safety", "dr_acc_disagreement_mps2", float, 0.05, "m/s^2",
+        "filter vs dead reckoning: growth of the allowed disagreement (a t, 0.5 a t^2)", 0, 10),
+    Key("safety", "dr_gyro_bias_sigma_radps", float, 2e-4, "rad/s",
+        "filter vs dead reckoning: gyro-bias difference allowed (tilt drift g s t^2/2, g s t^3/6)", 0, 1),
+    # --- TEST-ONLY fault injection (never set in flight; no MAVLink parameter) ----------------
+    Key("faults", "estimator_acc_bias_mps2", float, 0.0, "m/s^2",
+        "TEST HOOK: added to the filter's body-x accelerometer-bias state at each outage onset, to prove "
+        "that the safety net makes the autopilot fail safe on a wrong estimator; 0 = off", -5, 5),
     # --- EKF source-set switching ------------------------------------------------------------
     Key("ekf_source", "switch", str, "auto", "",
         "send MAV_CMD_SET_EKF_SOURCE_SET on outage entry/exit: auto (when ArduPilot), on, off",

@@ -12,11 +12,14 @@ States (:class:`Health`):
 - ``RECOVERING``: quality figures are good again; fixes are tested against the inertial solution.
   Only after ``recover_s`` of consecutive gated fixes does the state return to ``NORMAL``
   (hysteresis). Fixes are fused through the gate meanwhile, so the estimate converges onto the
-  returned GNSS before the autopilot is switched back to it. Good-quality fixes that keep failing
-  the gate for ``jump_after_s`` are the GNSS
-  being right and the inertial solution having drifted: the machine asks for a *jump*
-  (:attr:`Decision.jump`: re-initialise the position on the fix and increment reset_counter) and
-  stays in ``RECOVERING`` so the new solution must still prove itself.
+  returned GNSS before the autopilot is switched back to it. A fix that fails the gate but is
+  *believable* (the caller's statistics say the dead-reckoned estimate could be that far off: the
+  safety net's growth bound, companion/safety.py) is the GNSS being right and the inertial solution
+  having drifted: the machine asks for a *jump* at once (:attr:`Decision.jump`: re-initialise the
+  position on the fix and increment reset_counter) and stays in ``RECOVERING`` so the new solution
+  must still prove itself. Fixes that are neither gated nor believable are refused (a spoofing jump
+  right after the outage began); only if they keep coming for ``jump_after_s`` are they taken anyway
+  (the fallback, e.g. with the safety net off).
 
 The machine never reads a clock; ``t_us`` comes from the fixes and the IMU samples.
 """
@@ -48,7 +51,7 @@ class OutageConfig:
     gps_timeout_s: float = 1.0
     gate_failures: int = 5
     recover_s: float = 5.0
-    jump_after_s: float = 8.0
+    jump_after_s: float = 30.0
 
 
 def quality_failures(fix: GnssFix, cfg: OutageConfig) -> list[str]:
@@ -132,8 +135,12 @@ class OutageDetector:
         d.fuse = True
         return d
 
-    def gate_result(self, t_us: int, passed: bool, detail: str = "") -> Decision:
-        """The chi-square gate outcome of the fix at ``t_us`` (after fusing it through the gate)."""
+    def gate_result(self, t_us: int, passed: bool, detail: str = "", believable: bool = False,
+                    believable_why: str = "") -> Decision:
+        """The chi-square gate outcome of the fix at ``t_us`` (after fusing it through the gate).
+
+        ``believable``: a fix the gate refused is consistent with how far the estimate may have drifted
+        (only acted on in RECOVERING: a reset onto it at once)."""
         d = Decision(fuse=False)
         if self.state is Health.NORMAL:
             if passed:
@@ -152,6 +159,12 @@ class OutageDetector:
                     self._go(t_us, Health.NORMAL, f"GNSS consistent for {self.cfg.recover_s:g} s", d)
             else:
                 self._good_since_us = None
+                if believable:
+                    d.jump = True
+                    self._bad_gate_since_us = None
+                    self._good_since_us = t_us
+                    self._note(t_us, f"GNSS {believable_why}: position reset to it", d)
+                    return d
                 if self._bad_gate_since_us is None:
                     self._bad_gate_since_us = t_us
                 if t_us - self._bad_gate_since_us >= int(self.cfg.jump_after_s * 1e6):

@@ -79,9 +79,11 @@ from companion.mavio import (
 )
 from companion.outage import Health, OutageConfig, OutageDetector, Transition, is_zero_fix, quality_failures
 from companion.params import ParamServer, ParamValue
+from companion.safety import SafetyConfig, SafetyNet
 from companion.timebase import TimeMapper, UnixMapper
 from estimator.filter import FilterConfig, FilterFault, NavFilter
 from estimator.geodesy import Origin, fix_from_geodetic
+from estimator.integrity import MonitorLimits, horizontal_sigma
 from estimator.types import (
     AttitudeSample,
     FixType,
@@ -205,6 +207,8 @@ class Core:
         self.estimates_sent = 0
         # health and source sets
         self.detector = OutageDetector(self._outage_config())
+        self.safety = SafetyNet(self._safety_config())
+        self._next_integrity_log_us = 0
         self._ekf_want: int | None = None
         self._ekf_acked: int | None = None
         self._ekf_pending: dict[str, Any] | None = None
@@ -224,6 +228,9 @@ class Core:
         self._imu_dt_us = 0.0  # smoothed IMU interval (sensor time), for counting lost samples
         self.host_us = 0  # the latest host time the core was given (it never reads a clock itself)
         cfg.on_change(self._config_changed)
+        if float(cfg["faults.estimator_acc_bias_mps2"]) != 0.0:
+            log.warning("test_fault_armed", key="faults.estimator_acc_bias_mps2",
+                        value=float(cfg["faults.estimator_acc_bias_mps2"]))
 
     # ==================================================================== helpers
     def emit(self, dest: str, msg: Any) -> None:
@@ -255,6 +262,20 @@ class Core:
             recover_s=c["outage.recover_s"], jump_after_s=c["outage.jump_after_s"],
         )
 
+    def _safety_config(self) -> SafetyConfig:
+        c = self.cfg
+        return SafetyConfig(
+            enabled=bool(c["safety.enabled"]), acc_residual_mps2=float(c["safety.acc_residual_mps2"]),
+            max_outage_s=float(c["safety.max_outage_s"]), max_sigma_m=float(c["safety.max_sigma_m"]),
+            stop_action=str(c["safety.stop_action"]), return_n_sigma=float(c["safety.return_n_sigma"]),
+            monitor=bool(c["safety.monitor"]),
+            limits=MonitorLimits(pos_margin_m=float(c["safety.dr_pos_margin_m"]),
+                                 vel_margin_mps=float(c["safety.dr_vel_margin_mps"]),
+                                 acc_disagreement_mps2=float(c["safety.dr_acc_disagreement_mps2"]),
+                                 gyro_bias_sigma_radps=float(c["safety.dr_gyro_bias_sigma_radps"])),
+            fault_acc_bias_mps2=float(c["faults.estimator_acc_bias_mps2"]),
+        )
+
     def _filter_config_for(self, cfg: Config) -> FilterConfig:
         """The filter configuration ``cfg`` gives, from the preset again (a key set back to 0 = preset
         returns to the preset's value), with the origin this core has learned."""
@@ -262,6 +283,7 @@ class Core:
 
     def _config_changed(self, path: str) -> None:
         self.detector.cfg = self._outage_config()
+        self.safety.cfg = self._safety_config()
         if path == "outage.gate_probability":
             self._gate_cache.clear()
         if path.startswith("filter.") or path == "outage.dop_threshold":
@@ -294,6 +316,8 @@ class Core:
     def mav_state(self) -> int:
         """HEARTBEAT system_status: ACTIVE while estimates flow, STANDBY before, CRITICAL if the IMU stopped."""
         if self.filter is not None and self.filter.initialized and self.imu_alive:
+            if not self.safety.vouching:
+                return int(mav2.MAV_STATE_CRITICAL)  # estimating, but not vouching for it (safety net)
             return int(mav2.MAV_STATE_ACTIVE)
         if self.imu_count > 0 and not self.imu_alive:
             return int(mav2.MAV_STATE_CRITICAL)
@@ -465,6 +489,7 @@ class Core:
         except FilterFault as exc:
             self._filter_fault(exc)
             return
+        self.safety.on_imu(s)
         if self._switch_back_due_us is not None and s.t_us >= self._switch_back_due_us:
             self._switch_back_due_us = None
             if self.health is Health.NORMAL and self.ekf_switching:
@@ -587,11 +612,24 @@ class Core:
         if all(r.reason == "stale" for r in reports) and fix.t_us > f.t_us:
             return  # the fix is ahead of the filter (the IMU is late or stopped): not the GNSS's fault
         passed, detail = self._gate_outcome(reports)
-        d2 = self.detector.gate_result(fix.t_us, passed, detail)
+        believable, why = False, ""
+        if not passed and self.health is Health.RECOVERING and ffix.pos_ned_m is not None:
+            # the safety net's statistics: could the dead-reckoned estimate be as far off as this fix says?
+            believable, why = self.safety.fix_believable(f.state(), ffix.pos_ned_m, self._fix_sigma_h_m(fix))
+            self.log.info("gnss_return_check", believable=believable, why=why, gate=detail)
+        d2 = self.detector.gate_result(fix.t_us, passed, detail, believable, why)
         for tr in d2.transitions:
             self._transition(tr)
         if d2.jump:
             self._reset_filter(fix, "jump to GNSS")
+            self._safety_end("position reset onto GNSS")
+        elif passed and self.safety.active and self.health is not Health.OUTAGE:
+            self._safety_end("GNSS fix fused")
+
+    def _fix_sigma_h_m(self, fix: GnssFix) -> float:
+        """The fix's horizontal 1-sigma: the receiver's own figure, floored as R is (filter.min_pos_sigma_m)."""
+        s = fix.h_acc_m if math.isfinite(fix.h_acc_m) and fix.h_acc_m > 0 else self.fcfg.gnss_pos_h_sigma_m
+        return max(float(s), float(self.cfg["filter.min_pos_sigma_m"]))
 
     def _fix_for_filter(self, fix: GnssFix, f: NavFilter) -> GnssFix:
         """Antenna -> IMU reference point (lever arm), velocity as configured (see module docstring)."""
@@ -705,6 +743,7 @@ class Core:
             self._last_emit_pos = None
         self.log.info("filter_initialized", t_us=t, pos_ned_m=[round(float(v), 2) for v in pos],
                       reset_counter=self.reset_counter)
+        self._safety_end("estimator started from GNSS")
         self.text("info", "Nav: estimator initialised" if not had_filter else "Nav: estimator re-initialised")
         if self.notifier is not None:
             self.notifier.status("estimating")
@@ -778,6 +817,7 @@ class Core:
         if tr.new is Health.OUTAGE:
             if f is not None:
                 f.force_outage(True)
+                self._safety_start(f)
             self._switch_back_due_us = None
             self.text("warning", f"Nav: GNSS outage: {tr.reason}")
             if self.ekf_switching:
@@ -794,6 +834,52 @@ class Core:
             else:
                 self.text("notice", f"Nav: GNSS trusted again ({tr.reason})")
                 self._switch_back_due_us = tr.t_us + int(self.cfg["ekf_source.guard_s"] * 1e6)
+
+    # -------------------------------------------------------------------- safety net
+    def _safety_start(self, f: NavFilter) -> None:
+        """An outage began: the growth bound and the dead reckoning start from the filter's state (an
+        episode already running, RECOVERING -> OUTAGE again, goes on)."""
+        if not f.initialized or self.safety.active:
+            return
+        self.safety.start(f.state(), f.config)
+        if not self.safety.active:
+            return
+        self._next_integrity_log_us = 0
+        bias = float(self.cfg["faults.estimator_acc_bias_mps2"])
+        if bias != 0.0:  # TEST HOOK: corrupt the estimator after the dead reckoning took its snapshot
+            f.inject_acc_bias_fault(np.array([bias, 0.0, 0.0]))
+            self.log.warning("test_fault_injected", acc_bias_body_x_mps2=bias)
+            self.text("warning", f"Nav: TEST FAULT: estimator acc bias {bias:+g} m/s^2 injected")
+
+    def _safety_end(self, why: str) -> None:
+        if not self.safety.active:
+            return
+        resumed = self.safety.end()
+        self.log.info("safety_episode_end", reason=why, resumed=resumed)
+        if resumed:
+            self.text("notice", f"Nav: vouching again ({why})")
+
+    def _stopped_vouching(self, why: str) -> None:
+        silent = self.cfg["safety.stop_action"] == "silence"
+        self.counters["not_vouching"] += 1
+        self.log.error("not_vouching", reason=why, action=self.cfg["safety.stop_action"])
+        self.text("critical", f"Nav: not vouching for the estimate ({why}): "
+                  + ("estimates stopped" if silent else "covariance at maximum"))
+
+    def _integrity_log(self, st: NavState, sent_sigma_m: float) -> None:
+        """Once a second of sensor time during an outage: how close the safety net is to its limits."""
+        if not self.safety.active or st.t_us < self._next_integrity_log_us:
+            return
+        self._next_integrity_log_us = st.t_us + 1_000_000
+        b, v = self.safety.bound, self.safety.last_verdict
+        assert b is not None
+        extra: dict[str, object] = {}
+        if v is not None:
+            extra = {"dr_pos_diff_m": round(v.pos_diff_m, 2), "dr_pos_limit_m": round(v.pos_limit_m, 2),
+                     "dr_vel_diff_mps": round(v.vel_diff_mps, 3), "dr_vel_limit_mps": round(v.vel_limit_mps, 3)}
+        self.log.info("integrity", t_s=round(b.elapsed_s(st.t_us), 1), sent_sigma_m=round(sent_sigma_m, 2),
+                      filter_sigma_m=round(horizontal_sigma(st.pos_cov_ned_m2), 2),
+                      vouching=self.safety.vouching, **extra)
 
     # -------------------------------------------------------------------- EKF source set
     def _ekf_source(self, wanted: int, why: str) -> None:
@@ -876,6 +962,14 @@ class Core:
             self.reject("nonfinite_estimate")
             self._filter_fault(FilterFault("state", "non-finite state"))
             return
+        judged = self.safety.assess(st)
+        if judged.stopped_now:
+            self._stopped_vouching(judged.stopped_now)
+        self._integrity_log(st, judged.pos_sigma_m)
+        if not judged.vouch and self.cfg["safety.stop_action"] == "silence":
+            self.last_state = st  # diagnostics go on; the autopilot is told nothing
+            self._last_emit_pos = None
+            return
         if self._last_emit_pos is not None:
             # a jump is the part of the step the velocity does not explain (a plane at 20 m/s moves 0.7 m
             # between two 30 Hz estimates without any jump)
@@ -896,8 +990,9 @@ class Core:
             autopilot="px4" if self.ap_kind == "px4" else "ardupilot",
             att_sigma_floor_rad=float(self.cfg["output.attitude_sigma_floor_rad"]),
         )
-        quality = 100 if self.health is Health.NORMAL else 50
-        for m in self.enc.estimate(st, self.reset_counter, out, quality):
+        quality = 100 if self.health is Health.NORMAL else (50 if judged.vouch else 1)
+        sent = self.safety.inflated(st, judged) if self.safety.active else st
+        for m in self.enc.estimate(sent, self.reset_counter, out, quality):
             self.emit("autopilot", m)
         self.estimates_sent += 1
 
@@ -1016,6 +1111,8 @@ class Core:
 
     def _param_safe(self, path: str, value: Value) -> str:
         """"" if the filter would accept the configuration with ``path = value``, else why not."""
+        if path.startswith("faults."):
+            return "refused: test-only fault injection cannot be set over MAVLink"
         if not (path.startswith("filter.") or path == "outage.dop_threshold"):
             return ""
         trial = Config(self.cfg.as_dict())

@@ -667,6 +667,14 @@ class NavFilter:
         """The service's outage detector forces (or releases) the OUTAGE mode."""
         self._forced_outage = bool(on)
 
+    def inject_acc_bias_fault(self, delta_body_mps2: FloatArray) -> None:
+        """TEST HOOK (the service's ``faults.*`` keys): add ``delta_body_mps2`` to the accelerometer-bias
+        state, making the estimate deliberately wrong. Never called in normal operation."""
+        d = _vec3(delta_body_mps2)
+        if d is None or not self._initialized:
+            raise ValueError("inject_acc_bias_fault: a finite 3-vector, on an initialised filter")
+        self._x[M.ACC_B] = self._x[M.ACC_B] + d
+
     def update_gnss(
         self, fix: GnssFix, *, gate_nis: float | None = None, dry_run: bool = False
     ) -> list[FusionReport]:

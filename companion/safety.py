@@ -1,0 +1,211 @@
+"""The safety net: never keep the autopilot confident on an estimate the service cannot vouch for.
+
+Pure logic (no I/O, no clock), driven by :class:`companion.service.Core` with sensor time. One
+*episode* runs from the start of a GNSS outage until the estimate is anchored to GNSS again (a
+returned fix passes the gate, or the position is reset onto one). During an episode:
+
+- the covariance sent grows at least as fast as the error can: the horizontal position and velocity
+  variances are raised to :class:`estimator.integrity.GrowthBound` (``safety.acc_residual_mps2``),
+  never below the filter's own;
+- the service stops vouching (``safety.stop_action``: no estimates, or the largest covariance) when the
+  outage lasts longer than ``safety.max_outage_s``, when the bound exceeds ``safety.max_sigma_m``, or
+  when the filter disagrees with an independent dead reckoning of the same IMU samples
+  (:class:`estimator.integrity.IntegrityMonitor`, ``safety.dr_*``);
+- at GNSS return, a fix the chi-square gate refuses is still believable if the estimate could be that
+  far off (:meth:`SafetyNet.fix_believable`, ``safety.return_n_sigma`` times the bound): the service
+  then resets onto it at once instead of waiting ``outage.jump_after_s``. A jump with no outage
+  before it (spoofing) is far outside a bound that has only just started growing, and is refused.
+
+Once it has stopped vouching it stays stopped for the rest of the episode; the next anchoring to GNSS
+ends the episode and estimates resume.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from estimator.filter import FilterConfig
+from estimator.geodesy import EARTH_RATE_RADPS, gravity_mps2
+from estimator.integrity import (
+    STANDARD_GRAVITY_MPS2,
+    DeadReckoner,
+    GrowthBound,
+    IntegrityMonitor,
+    MonitorLimits,
+    Verdict,
+    horizontal_sigma,
+)
+from estimator.types import FloatArray, ImuSample, NavState
+
+# EKF3's AP_VisualOdom clamps the position error it is told to [VISO_POS_M_NSE, 100] m: a larger
+# sigma cannot be conveyed, so the largest covariance the service sends is this one
+AUTOPILOT_MAX_POS_SIGMA_M = 100.0
+NOT_VOUCHED_VEL_SIGMA_MPS = 10.0  # per axis, with safety.stop_action = "inflate"
+
+
+@dataclass(frozen=True, slots=True)
+class SafetyConfig:
+    enabled: bool = True
+    acc_residual_mps2: float = 0.04
+    max_outage_s: float = 120.0
+    max_sigma_m: float = 100.0
+    stop_action: str = "silence"  # "silence" (no estimates) or "inflate" (largest covariance)
+    return_n_sigma: float = 3.0
+    monitor: bool = True
+    limits: MonitorLimits = field(default_factory=MonitorLimits)
+    fault_acc_bias_mps2: float = 0.0  # TEST ONLY (faults.estimator_acc_bias_mps2)
+
+
+@dataclass(frozen=True, slots=True)
+class Assessment:
+    vouch: bool
+    stopped_now: str  # non-empty on the call that stopped vouching: why
+    pos_sigma_m: float  # the horizontal 1-sigma to send (bound or filter, whichever is larger)
+    vel_sigma_mps: float
+
+
+def _gravity(fcfg: FilterConfig) -> float:
+    if math.isfinite(fcfg.gravity_mps2):
+        return float(fcfg.gravity_mps2)
+    if math.isfinite(fcfg.origin_lat_rad):
+        return gravity_mps2(fcfg.origin_lat_rad)
+    return STANDARD_GRAVITY_MPS2
+
+
+class SafetyNet:
+    def __init__(self, cfg: SafetyConfig) -> None:
+        self.cfg = cfg
+        self.bound: GrowthBound | None = None
+        self.monitor: IntegrityMonitor | None = None
+        self.vouching = True
+        self.reason = ""
+        self.last_verdict: Verdict | None = None
+        self.episodes = 0
+        self.stops = 0
+
+    @property
+    def active(self) -> bool:
+        return self.bound is not None
+
+    def start(self, st: NavState, fcfg: FilterConfig) -> None:
+        """An outage began at ``st.t_us`` (the filter's latest state): the bound and the dead reckoning
+        start from it. Does nothing when an episode is already running (RECOVERING -> OUTAGE again)."""
+        if self.bound is not None or not self.cfg.enabled:
+            return
+        self.episodes += 1
+        self.bound = GrowthBound(st.t_us, horizontal_sigma(st.pos_cov_ned_m2), horizontal_sigma(st.vel_cov_ned_m2ps2),
+                                 self.cfg.acc_residual_mps2)
+        self.vouching = True
+        self.reason = ""
+        self.last_verdict = None
+        if not self.cfg.monitor:
+            self.monitor = None
+            return
+        if fcfg.accel_scale:
+            bias, scale = st.acc_bias_body_mps2, 1.0 + st.acc_awnb_body_mps2
+        elif fcfg.awnb:
+            bias, scale = st.acc_bias_body_mps2 + st.acc_awnb_body_mps2, np.ones(3)
+        else:
+            bias, scale = st.acc_bias_body_mps2, np.ones(3)
+        w_ie = None
+        if fcfg.earth_rate and math.isfinite(fcfg.origin_lat_rad):
+            lat = fcfg.origin_lat_rad
+            w_ie = np.array([EARTH_RATE_RADPS * math.cos(lat), 0.0, -EARTH_RATE_RADPS * math.sin(lat)])
+        g = _gravity(fcfg)
+        dr = DeadReckoner(st.t_us, st.pos_ned_m, st.vel_ned_mps, st.q_ned_from_body_wxyz, bias,
+                          st.gyro_bias_body_radps, acc_scale_body=scale, gravity_mps2=g, earth_rate_ned_radps=w_ie,
+                          max_dt_s=fcfg.max_dt_s)
+        self.monitor = IntegrityMonitor(dr, dataclasses.replace(self.cfg.limits, gravity_mps2=g))
+
+    def end(self) -> bool:
+        """The estimate is anchored to GNSS again. True if the service had stopped vouching (resumes now)."""
+        was_stopped = self.bound is not None and not self.vouching
+        self.bound = None
+        self.monitor = None
+        self.vouching = True
+        self.reason = ""
+        return was_stopped
+
+    def on_imu(self, s: ImuSample) -> None:
+        if self.monitor is not None and self.vouching:
+            self.monitor.on_imu(s)
+
+    def assess(self, st: NavState) -> Assessment:
+        """Vouch for ``st``? And with which horizontal sigmas (the covariance the autopilot is told)."""
+        p_f = horizontal_sigma(st.pos_cov_ned_m2)
+        v_f = horizontal_sigma(st.vel_cov_ned_m2ps2)
+        b = self.bound
+        if b is None:
+            return Assessment(True, "", p_f, v_f)
+        ps, vs = b.pos_sigma_m(st.t_us, p_f), b.vel_sigma_mps(st.t_us, v_f)
+        if not self.vouching:
+            return Assessment(False, "", ps, vs)
+        why = ""
+        t_s = b.elapsed_s(st.t_us)
+        if t_s > self.cfg.max_outage_s:
+            why = f"outage {t_s:.0f} s longer than {self.cfg.max_outage_s:g} s"
+        elif ps > self.cfg.max_sigma_m:
+            why = f"error bound {ps:.0f} m above {self.cfg.max_sigma_m:g} m"
+        elif self.monitor is not None:
+            v = self.monitor.check(st.t_us, st.pos_ned_m, st.vel_ned_mps)
+            self.last_verdict = v
+            if not v.ok:
+                why = v.why()
+        if why:
+            self.vouching = False
+            self.reason = why
+            self.stops += 1
+            return Assessment(False, why, ps, vs)
+        return Assessment(True, "", ps, vs)
+
+    def fix_believable(self, st: NavState, fix_pos_ned_m: FloatArray, fix_sigma_h_m: float) -> tuple[bool, str]:
+        """At GNSS return: could the estimate be as far off as this fix says? (then reset onto it)
+
+        Not vouching any more: nothing to hold the fix against, so it is taken. No episode (GNSS was never
+        lost, e.g. a spoofing jump): only the filter's own gate decides, so False here."""
+        b = self.bound
+        off = float(np.hypot(*(np.asarray(fix_pos_ned_m, dtype=float)[:2] - st.pos_ned_m[:2])))
+        if b is None:
+            return False, f"{off:.1f} m off with no outage before it"
+        if not self.vouching:
+            return True, f"{off:.1f} m off, estimate not vouched for"
+        s = b.pos_sigma_m(st.t_us, horizontal_sigma(st.pos_cov_ned_m2))
+        lim = self.cfg.return_n_sigma * math.hypot(s, max(fix_sigma_h_m, 0.0))
+        if off <= lim:
+            return True, f"{off:.1f} m off, within {lim:.1f} m the dead reckoning allows"
+        return False, f"{off:.1f} m off, beyond {lim:.1f} m the dead reckoning allows"
+
+    def inflated(self, st: NavState, a: Assessment) -> NavState:
+        """``st`` with its horizontal position/velocity variances raised to the assessment's sigmas (the
+        2x2 blocks scaled, so their shape is kept), capped by what the autopilot can be told."""
+        if a.vouch:
+            pos = _raise_h(st.pos_cov_ned_m2, min(a.pos_sigma_m, AUTOPILOT_MAX_POS_SIGMA_M))
+            vel = _raise_h(st.vel_cov_ned_m2ps2, a.vel_sigma_mps)
+        else:  # the largest the autopilot can be told, on each horizontal axis
+            pos = _raise_h(st.pos_cov_ned_m2, math.sqrt(2.0) * AUTOPILOT_MAX_POS_SIGMA_M)
+            vel = _raise_h(st.vel_cov_ned_m2ps2, max(a.vel_sigma_mps, math.sqrt(2.0) * NOT_VOUCHED_VEL_SIGMA_MPS))
+        return dataclasses.replace(st, pos_cov_ned_m2=pos, vel_cov_ned_m2ps2=vel)
+
+
+def _raise_h(cov: FloatArray, sigma: float) -> FloatArray:
+    """The covariance with its horizontal block raised so that trace(block) = sigma^2 (never lowered)."""
+    c: FloatArray = 0.5 * (np.asarray(cov, dtype=float) + np.asarray(cov, dtype=float).T)
+    tr = float(c[0, 0] + c[1, 1])
+    want = sigma * sigma
+    if not math.isfinite(want) or want <= tr:
+        return c
+    out: FloatArray = c.copy()
+    if tr > 1e-12:
+        k = want / tr
+        out[:2, :2] = c[:2, :2] * k
+        out[:2, 2] *= math.sqrt(k)
+        out[2, :2] *= math.sqrt(k)
+    else:
+        out[:2, :2] = np.eye(2) * (want / 2.0)
+        out[:2, 2] = 0.0
+        out[2, :2] = 0.0
+    return out
