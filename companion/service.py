@@ -209,6 +209,7 @@ class Core:
         self.detector = OutageDetector(self._outage_config())
         self.safety = SafetyNet(self._safety_config())
         self._next_integrity_log_us = 0
+        self._refused_text_us: int | None = None  # sensor time of the last "GNSS refused" STATUSTEXT
         self._ekf_want: int | None = None
         self._ekf_acked: int | None = None
         self._ekf_pending: dict[str, Any] | None = None
@@ -617,6 +618,9 @@ class Core:
             # the safety net's statistics: could the dead-reckoned estimate be as far off as this fix says?
             believable, why = self.safety.fix_believable(f.state(), ffix.pos_ned_m, self._fix_sigma_h_m(fix))
             self.log.info("gnss_return_check", believable=believable, why=why, gate=detail)
+            if not believable and (self._refused_text_us is None or fix.t_us - self._refused_text_us >= 10_000_000):
+                self._refused_text_us = fix.t_us  # said once, then every 10 s while it lasts
+                self.text("warning", f"Nav: GNSS refused: {why} (spoofing or glitch?)")
         d2 = self.detector.gate_result(fix.t_us, passed, detail, believable, why)
         for tr in d2.transitions:
             self._transition(tr)
@@ -823,6 +827,7 @@ class Core:
             if self.ekf_switching:
                 self._ekf_source(int(self.cfg["ekf_source.outage_set"]), "GNSS outage")
         elif tr.new is Health.RECOVERING:
+            self._refused_text_us = None
             if f is not None:
                 f.force_outage(False)  # fuse the returned GNSS through the gate (converge before switching)
             self.text("notice", f"Nav: GNSS back, checking ({tr.reason})")
