@@ -62,6 +62,8 @@ class Flight:
     outage_us: tuple[int, int] | None = None  # [start, end) sensor time with fix_type 1
     gps_offset_after_m: tuple[float, float, float] = (0.0, 0.0, 0.0)  # added once the outage has ended
     gps_silent: bool = False  # outage as silence instead of fix_type 1
+    spoof_us: tuple[int, int] | None = None  # [start, end) sensor time with the position offset by spoof_offset_m
+    spoof_offset_m: tuple[float, float, float] = (40.0, 0.0, 0.0)  # good quality figures throughout
 
     def pos(self, t_us: int) -> np.ndarray:
         return np.array(self.vel_ned_mps) * (t_us - T0_US) * 1e-6
@@ -190,6 +192,8 @@ class Peer(asyncio.DatagramProtocol):
         pos = f.pos(fix_t_us)
         if f.after_outage(fix_t_us):
             pos = pos + np.array(f.gps_offset_after_m)
+        if f.spoof_us is not None and f.spoof_us[0] <= fix_t_us < f.spoof_us[1]:
+            pos = pos + np.array(f.spoof_offset_m)
         lat, lon, alt = geodetic_from_ned(ref, pos, "ardupilot")
         vn, ve = f.vel_ned_mps[0], f.vel_ned_mps[1]
         bad = f.in_outage(fix_t_us)

@@ -165,6 +165,31 @@ class TestRecovery:
             d.gate_result(tk, True)
         assert state(d) is Health.NORMAL
 
+    def test_believable_fix_is_taken_at_once(self) -> None:
+        """A refused fix the caller's statistics find believable asks for a jump on that very fix, once;
+        the fixes after it must still prove themselves for recover_s."""
+        d = self._outage()
+        t = 2 * S
+        d.on_fix(fix(t))
+        res = d.gate_result(t, False, "NIS 900", believable=True, believable_why="30.0 m off, within 60 m")
+        assert res.jump
+        assert "30.0 m off, within 60 m: position reset to it" in d.history[-1].reason
+        assert state(d) is Health.RECOVERING
+        for k in range(1, 12):  # gated fixes after the reset: NORMAL only after recover_s (2 s)
+            d.on_fix(fix(t + k * 200_000))
+            assert not d.gate_result(t + k * 200_000, True).jump
+        assert state(d) is Health.NORMAL
+        assert d.history[-1].t_us == t + 2 * S  # recover_s counted from the reset fix
+
+    def test_unbelievable_fix_waits_for_the_fallback(self) -> None:
+        """Not believable (a spoofed jump): refused until jump_after_s (4 s here), not taken at once."""
+        d = self._outage()
+        t = 2 * S
+        d.on_fix(fix(t))
+        jumps = [k for k in range(0, 21) if (d.on_fix(fix(t + k * 200_000)) and
+                                             d.gate_result(t + k * 200_000, False, believable=False).jump)]
+        assert jumps == [20]
+
     def test_every_transition_has_a_reason(self) -> None:
         """The history records old, new and a non-empty reason for every transition."""
         d = self._outage()
