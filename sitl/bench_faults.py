@@ -135,10 +135,12 @@ CASES: list[Case] = [
          texts=("GNSS outage",)),
     Case("jamming 5 s", (f"jam:{F}:5",), "outage declared; dead reckoning; recovery", 1.0, after_extra_m=1.0,
          settle_s=9.0, texts=("GNSS outage",)),
-    Case("spoof jump 30 m", (f"spoof:{F}:30",), "jump rejected for outage.jump_after_s (8 s), then taken with "
-         "reset_counter", 30.0, min_resets=1, after=False, texts=("GNSS outage",)),
-    Case("pull-off 1 m/s", (f"pulloff:{F}:1",), "detected by the gate; after 8 s of disagreement taken with "
-         "reset_counter (the estimate follows the spoofer)", 30.0, min_resets=1, after=False),
+    Case("spoof jump 30 m", (f"spoof:{F}:30",), "jump refused: outside the growth bound of an outage that has "
+         "just begun (safety.return_n_sigma), so not followed for the rest of the flight", 2.0, after=False,
+         texts=("GNSS outage", "GNSS refused")),
+    Case("pull-off 1 m/s", (f"pulloff:{F}:1",), "detected by the gate; refused while outside the growth bound "
+         "(not followed for the 17 s left; a longer pull-off is taken once the bound allows it)", 2.0, after=False,
+         texts=("GNSS refused",)),
 ]
 
 

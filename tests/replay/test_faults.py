@@ -77,7 +77,8 @@ class TestTimelineAndGnssFaults:
         _check(evaluate(case, _fly(flight, case), clean))
 
     def test_spoof_rejected_before_taken(self, flight: ReplayInput, clean: ReplayResult) -> None:
-        """A 30 m jump with good DOP is not followed for outage.jump_after_s; when it is, reset_counter says so."""
+        """A 30 m jump with good DOP and no outage before it is not followed (issue 13: not within its first
+        15 s): the estimate dead-reckons on the true track to the end of the flight (17 s), no reset."""
         import numpy as np
 
         case = _case("spoof jump 30 m")
@@ -86,11 +87,10 @@ class TestTimelineAndGnssFaults:
         t_fault = flight.span_us[0] + int(15.0 * 1e6)
         ref = flight.reference.pos_at(est.t_us)
         eh = np.hypot(*(est.pos_ned_m[:, :2] - ref[:, :2]).T)
-        rejected = (est.t_us >= t_fault) & (est.t_us < t_fault + 7_000_000)
-        assert eh[rejected].max() < 2.0  # dead reckoning while the fixes are rejected
-        taken = np.nonzero(eh > 10.0)[0]
-        assert taken.size, "the spoofed position was never taken"
-        assert est.reset_counter[taken[0]] > est.reset_counter[np.nonzero(rejected)[0][0]]
+        after = est.t_us >= t_fault
+        assert est.t_us[after][-1] - t_fault > 15_000_000
+        assert eh[after].max() < 2.0  # dead reckoning while the fixes are refused
+        assert len(set(est.reset_counter[after].tolist())) == 1
 
     def test_reboot_restores_time_base(self, flight: ReplayInput) -> None:
         """After a reboot the estimates carry the autopilot's new (restarted) boot time."""
