@@ -16,8 +16,8 @@ LEVEL = np.array([1.0, 0.0, 0.0, 0.0])
 YAW_EAST = np.array([math.cos(math.pi / 4), 0.0, 0.0, math.sin(math.pi / 4)])  # body x points east
 
 
-def run_dr(dr: DeadReckoner, seconds: float, acc: tuple[float, float, float], gyro: tuple[float, float, float],
-           dt_us: int = 10_000) -> None:
+def run_dr(dr: DeadReckoner, seconds: float, acc: tuple[float, ...] | np.ndarray,
+           gyro: tuple[float, ...] | np.ndarray, dt_us: int = 10_000) -> None:
     t = dr.t_us
     for _ in range(int(seconds * S / dt_us)):
         t += dt_us
@@ -64,7 +64,7 @@ class TestDeadReckoner:
         """A sensor reading only its biases is a vehicle at rest."""
         ab, gb = np.array([0.1, -0.05, 0.02]), np.array([1e-3, -2e-3, 5e-4])
         dr = DeadReckoner(0, np.zeros(3), np.zeros(3), LEVEL, ab, gb, gravity_mps2=G)
-        run_dr(dr, 20.0, tuple(ab + [0.0, 0.0, -G]), tuple(gb))  # type: ignore[arg-type]
+        run_dr(dr, 20.0, ab + np.array([0.0, 0.0, -G]), gb)
         assert np.abs(dr.pos_ned_m).max() < 1e-6
         assert np.allclose(dr.q_ned_from_body_wxyz, LEVEL)
 
