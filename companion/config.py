@@ -282,11 +282,15 @@ SCHEMA: tuple[Key, ...] = (
         "growth-bound sigmas of the estimate", 1, 50),
     Key("safety", "monitor", bool, True, "",
         "compare the filter with an independent dead reckoning of the same IMU samples during an outage"),
+    Key("safety", "dr_attitude", str, "filter", "",
+        "dead reckoning attitude: filter (rotate the specific force with the filter's attitude: checks its "
+        "accelerometer-bias and velocity states, robust to gyro-bias errors) or gyro (integrate the gyros: "
+        "also checks the attitude, but drifts with a wrongly learned gyro bias)", choices=("filter", "gyro")),
     Key("safety", "dr_pos_margin_m", float, 2.0, "m",
         "filter vs dead reckoning: horizontal position disagreement allowed at the outage start", 0.1, 10000),
-    Key("safety", "dr_vel_margin_mps", float, 0.5, "m/s",
+    Key("safety", "dr_vel_margin_mps", float, 0.3, "m/s",
         "filter vs dead reckoning: horizontal velocity disagreement allowed at the outage start", 0.01, 1000),
-    Key("safety", "dr_acc_disagreement_mps2", float, 0.05, "m/s^2",
+    Key("safety", "dr_acc_disagreement_mps2", float, 0.1, "m/s^2",
         "filter vs dead reckoning: growth of the allowed disagreement (a t, 0.5 a t^2)", 0, 10),
     Key("safety", "dr_gyro_bias_sigma_radps", float, 2e-4, "rad/s",
         "filter vs dead reckoning: gyro-bias difference allowed (tilt drift g s t^2/2, g s t^3/6)", 0, 1),

@@ -56,6 +56,7 @@ class SafetyConfig:
     stop_action: str = "silence"  # "silence" (no estimates) or "inflate" (largest covariance)
     return_n_sigma: float = 3.0
     monitor: bool = True
+    dr_attitude: str = "filter"  # "filter": rotate with the filter's attitude; "gyro": integrate the gyros
     limits: MonitorLimits = field(default_factory=MonitorLimits)
     fault_acc_bias_mps2: float = 0.0  # TEST ONLY (faults.estimator_acc_bias_mps2)
 
@@ -130,9 +131,11 @@ class SafetyNet:
         self.reason = ""
         return was_stopped
 
-    def on_imu(self, s: ImuSample) -> None:
+    def on_imu(self, s: ImuSample, filter_q_ned_from_body_wxyz: FloatArray | None = None) -> None:
+        """One IMU sample (after the filter predicted with it); the filter's attitude is used when
+        ``dr_attitude = "filter"``."""
         if self.monitor is not None and self.vouching:
-            self.monitor.on_imu(s)
+            self.monitor.on_imu(s, filter_q_ned_from_body_wxyz if self.cfg.dr_attitude == "filter" else None)
 
     def assess(self, st: NavState) -> Assessment:
         """Vouch for ``st``? And with which horizontal sigmas (the covariance the autopilot is told)."""
@@ -165,12 +168,12 @@ class SafetyNet:
     def fix_believable(self, st: NavState, fix_pos_ned_m: FloatArray, fix_sigma_h_m: float) -> tuple[bool, str]:
         """At GNSS return: could the estimate be as far off as this fix says? (then reset onto it)
 
-        Not vouching any more: nothing to hold the fix against, so it is taken. No episode (GNSS was never
-        lost, e.g. a spoofing jump): only the filter's own gate decides, so False here."""
+        Not vouching any more: nothing to hold the fix against, so it is taken. No episode (the estimate was
+        anchored to GNSS since, or never lost it): only the filter's own gate decides, so False here."""
         b = self.bound
         off = float(np.hypot(*(np.asarray(fix_pos_ned_m, dtype=float)[:2] - st.pos_ned_m[:2])))
         if b is None:
-            return False, f"{off:.1f} m off with no outage before it"
+            return False, f"{off:.1f} m off an estimate anchored to GNSS"
         if not self.vouching:
             return True, f"{off:.1f} m off, estimate not vouched for"
         s = b.pos_sigma_m(st.t_us, horizontal_sigma(st.pos_cov_ned_m2))

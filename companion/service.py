@@ -269,7 +269,7 @@ class Core:
             enabled=bool(c["safety.enabled"]), acc_residual_mps2=float(c["safety.acc_residual_mps2"]),
             max_outage_s=float(c["safety.max_outage_s"]), max_sigma_m=float(c["safety.max_sigma_m"]),
             stop_action=str(c["safety.stop_action"]), return_n_sigma=float(c["safety.return_n_sigma"]),
-            monitor=bool(c["safety.monitor"]),
+            monitor=bool(c["safety.monitor"]), dr_attitude=str(c["safety.dr_attitude"]),
             limits=MonitorLimits(pos_margin_m=float(c["safety.dr_pos_margin_m"]),
                                  vel_margin_mps=float(c["safety.dr_vel_margin_mps"]),
                                  acc_disagreement_mps2=float(c["safety.dr_acc_disagreement_mps2"]),
@@ -490,7 +490,9 @@ class Core:
         except FilterFault as exc:
             self._filter_fault(exc)
             return
-        self.safety.on_imu(s)
+        if self.safety.active:
+            q = f.x[6:10] if self.cfg["safety.dr_attitude"] == "filter" else None  # the state's q, wxyz
+            self.safety.on_imu(s, q)
         if self._switch_back_due_us is not None and s.t_us >= self._switch_back_due_us:
             self._switch_back_due_us = None
             if self.health is Health.NORMAL and self.ekf_switching:
@@ -614,7 +616,8 @@ class Core:
             return  # the fix is ahead of the filter (the IMU is late or stopped): not the GNSS's fault
         passed, detail = self._gate_outcome(reports)
         believable, why = False, ""
-        if not passed and self.health is Health.RECOVERING and ffix.pos_ned_m is not None:
+        if (not passed and self.health is Health.RECOVERING and ffix.pos_ned_m is not None
+                and self._position_refused(reports)):
             # the safety net's statistics: could the dead-reckoned estimate be as far off as this fix says?
             believable, why = self.safety.fix_believable(f.state(), ffix.pos_ned_m, self._fix_sigma_h_m(fix))
             self.log.info("gnss_return_check", believable=believable, why=why, gate=detail)
@@ -629,6 +632,14 @@ class Core:
             self._safety_end("position reset onto GNSS")
         elif passed and self.safety.active and self.health is not Health.OUTAGE:
             self._safety_end("GNSS fix fused")
+
+    def _position_refused(self, reports: list[FusionReport]) -> bool:
+        """Did the gate refuse the fix's position (not only its velocity)? Only a position the estimate
+        disagrees with calls for a reset onto it."""
+        for r in reports:
+            if r.source == "gnss_pos" and r.dim > 0:
+                return r.mode is Mode.OUTAGE or not (math.isfinite(r.nis) and r.nis <= self.gate(r.dim))
+        return False
 
     def _fix_sigma_h_m(self, fix: GnssFix) -> float:
         """The fix's horizontal 1-sigma: the receiver's own figure, floored as R is (filter.min_pos_sigma_m)."""
@@ -868,8 +879,10 @@ class Core:
         silent = self.cfg["safety.stop_action"] == "silence"
         self.counters["not_vouching"] += 1
         self.log.error("not_vouching", reason=why, action=self.cfg["safety.stop_action"])
-        self.text("critical", f"Nav: not vouching for the estimate ({why}): "
-                  + ("estimates stopped" if silent else "covariance at maximum"))
+        if silent:
+            self.text("critical", f"Nav: not vouching for the estimate ({why}): estimates stopped")
+        else:
+            self.text("critical", f"Nav: not vouching for the estimate ({why}): covariance at maximum")
 
     def _integrity_log(self, st: NavState, sent_sigma_m: float) -> None:
         """Once a second of sensor time during an outage: how close the safety net is to its limits."""

@@ -112,9 +112,13 @@ class DeadReckoner:
         self.steps = 0
         self.skipped = 0
 
-    def step(self, imu: ImuSample) -> None:
+    def step(self, imu: ImuSample, q_ned_from_body_wxyz: FloatArray | None = None) -> None:
         """Integrate one sample (held over the interval since the previous one). Non-finite samples, time
-        not increasing, or gaps longer than ``max_dt_s`` are skipped (time moves on) and counted."""
+        not increasing, or gaps longer than ``max_dt_s`` are skipped (time moves on) and counted.
+
+        ``q_ned_from_body_wxyz``: rotate the specific force with this attitude (the filter's, at the end of
+        the step) instead of the gyro-integrated one: the velocity and position then check the filter's
+        accelerometer-bias and velocity states only, not its attitude."""
         dt = (int(imu.t_us) - self.t_us) * 1e-6
         acc = np.asarray(imu.acc_body_mps2, dtype=float)
         gyro = np.asarray(imu.gyro_body_radps, dtype=float)
@@ -136,8 +140,13 @@ class DeadReckoner:
         dq = np.array([math.cos(half), k * theta[0], k * theta[1], k * theta[2]])
         q1 = _quat_mul(q0, dq)
         q1 /= math.sqrt(float(q1 @ q1))
-        qm = q0 + q1  # the half-way rotation (same as the filter's model)
-        qm /= math.sqrt(float(qm @ qm))
+        if q_ned_from_body_wxyz is not None:
+            qe = np.asarray(q_ned_from_body_wxyz, dtype=float)
+            q1 = qe / math.sqrt(float(qe @ qe))
+            qm = q1
+        else:
+            qm = q0 + q1  # the half-way rotation (same as the filter's model)
+            qm /= math.sqrt(float(qm @ qm))
         f_body = acc * self.acc_scale_body - self.acc_bias_body_mps2
         a_ned = _rotate(qm, f_body) + self.grav_ned_mps2
         v1 = self.vel_ned_mps + a_ned * dt
@@ -152,8 +161,8 @@ class MonitorLimits:
     """How far the filter may legitimately drift from the plain dead reckoning (see the module docstring)."""
 
     pos_margin_m: float = 2.0
-    vel_margin_mps: float = 0.5
-    acc_disagreement_mps2: float = 0.05  # a_dis
+    vel_margin_mps: float = 0.3
+    acc_disagreement_mps2: float = 0.1  # a_dis
     gyro_bias_sigma_radps: float = 2e-4  # sigma_bg
     gravity_mps2: float = STANDARD_GRAVITY_MPS2
 
@@ -190,8 +199,8 @@ class IntegrityMonitor:
         self.onset_us = dr.t_us
         self.worst_ratio = 0.0  # largest diff/limit seen (diagnostics: how close to tripping)
 
-    def on_imu(self, imu: ImuSample) -> None:
-        self.dr.step(imu)
+    def on_imu(self, imu: ImuSample, q_ned_from_body_wxyz: FloatArray | None = None) -> None:
+        self.dr.step(imu, q_ned_from_body_wxyz)
 
     def check(self, t_us: int, pos_ned_m: FloatArray, vel_ned_mps: FloatArray) -> Verdict:
         """Compare the filter's horizontal position/velocity at ``t_us`` (the dead reckoning's own time)."""

@@ -267,8 +267,8 @@ class TestSysidAllowList:
     def test_param_set_from_other_sysid_refused(self, run: Run) -> None:
         """Sysid 42, correctly signed: PARAM_VALUE with the old value, STATUSTEXT why, value unchanged."""
         since = run.marks["other"]
-        assert run.other.param("NAV_JUMP_S", since)[:1] == [pytest.approx(8.0)]
-        assert run.values["jump_after_other"] == pytest.approx(8.0)
+        assert run.other.param("NAV_JUMP_S", since)[:1] == [pytest.approx(30.0)]  # the default, unchanged
+        assert run.values["jump_after_other"] == pytest.approx(30.0)
         assert "PARAM_SET from sysid 42 refused (not in security.param_sysids)" in run.other.texts(since)
         assert run.svc.core.counters["param_set_sysid_refused"] == 1
 

@@ -93,7 +93,7 @@ class TestMonitor:
 
     def test_corrupted_filter_trips_within_seconds(self) -> None:
         """A filter whose accelerometer bias is 0.2 m/s^2 off: the velocity test trips at about
-        (0.5 m/s) / (0.2 - 0.05 m/s^2) = 3.3 s, while its position is still about 1 m off."""
+        (0.3 m/s) / (0.2 - 0.1 m/s^2) = 3 s, while its position is still about 1 m off."""
         dr, corrupted = self._pair()
         mon = IntegrityMonitor(dr, MonitorLimits(gravity_mps2=G))
         tripped = None
@@ -107,7 +107,7 @@ class TestMonitor:
                 tripped = v
                 break
         assert tripped is not None
-        assert tripped.t_s == pytest.approx(3.4, abs=0.3)
+        assert tripped.t_s == pytest.approx(3.05, abs=0.2)
         assert tripped.pos_diff_m < 1.5
         assert "m/s from dead reckoning" in tripped.why()
 
@@ -124,9 +124,23 @@ class TestMonitor:
     def test_limits_grow(self) -> None:
         lim = MonitorLimits(pos_margin_m=2.0, vel_margin_mps=0.5, acc_disagreement_mps2=0.05,
                             gyro_bias_sigma_radps=2e-4, gravity_mps2=G)
-        assert lim.pos_limit_m(0.0) == 2.0 and lim.vel_limit_mps(0.0) == 0.5
+        assert lim.pos_limit_m(0.0) == 2.0 and lim.vel_limit_mps(0.0) == 0.5  # explicit figures, not defaults
         assert lim.pos_limit_m(60.0) == pytest.approx(2.0 + 0.5 * 0.05 * 3600 + G * 2e-4 * 60 ** 3 / 6)
         assert lim.vel_limit_mps(60.0) == pytest.approx(0.5 + 0.05 * 60 + G * 2e-4 * 3600 / 2)
+
+    def test_filter_attitude_mode_ignores_a_gyro_bias_error(self) -> None:
+        """With the filter's attitude the dead reckoning does not drift with a wrongly learned gyro bias
+        (1e-3 rad/s of roll here), which integrating the gyros does (tilt -> about g w t^3 / 6)."""
+        gyro_dr = DeadReckoner(0, np.zeros(3), np.zeros(3), LEVEL, np.zeros(3), np.array([1e-3, 0.0, 0.0]),
+                               gravity_mps2=G)
+        filt_dr = DeadReckoner(0, np.zeros(3), np.zeros(3), LEVEL, np.zeros(3), np.array([1e-3, 0.0, 0.0]),
+                               gravity_mps2=G)
+        for k in range(1, 2001):
+            s = ImuSample(k * 10_000, np.array([0.0, 0.0, -G]), np.zeros(3))
+            gyro_dr.step(s)
+            filt_dr.step(s, LEVEL)  # the filter kept the vehicle level (it fused an attitude input)
+        assert abs(gyro_dr.pos_ned_m[1]) > 10.0
+        assert np.abs(filt_dr.pos_ned_m).max() < 1e-6
 
     def test_non_finite_filter_output_trips(self) -> None:
         dr, _ = self._pair()

@@ -88,7 +88,7 @@ class TestEpisode:
             if not a.vouch:
                 stopped = (ts, a.stopped_now)
                 break
-        assert stopped is not None and stopped[0] < 4.0
+        assert stopped is not None and stopped[0] < 3.5
         assert "dead reckoning" in stopped[1]
 
     def test_disabled_does_nothing(self) -> None:
