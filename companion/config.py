@@ -280,6 +280,10 @@ SCHEMA: tuple[Key, ...] = (
     Key("safety", "return_n_sigma", float, 3.0, "",
         "at GNSS return, a fix the gate refuses is taken at once (position reset) when it is within this many "
         "growth-bound sigmas of the estimate", 1, 50),
+    Key("safety", "return_switch", bool, False, "",
+        "when the returned GNSS is taken because the growth bound allows it, switch the autopilot back to the "
+        "GNSS source set at once instead of after recover_s + guard_s (the estimate it flies on is reset onto "
+        "GNSS either way; measured on EKF3: no difference to its failsafe after a 56 m correction)"),
     Key("safety", "monitor", bool, True, "",
         "compare the filter with an independent dead reckoning of the same IMU samples during an outage"),
     Key("safety", "dr_attitude", str, "filter", "",

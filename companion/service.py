@@ -630,6 +630,10 @@ class Core:
         if d2.jump:
             self._reset_filter(fix, "jump to GNSS")
             self._safety_end("position reset onto GNSS")
+            if believable and self.ekf_switching and self.cfg["safety.return_switch"]:
+                # the returned GNSS is consistent with what the outage allows: the autopilot takes it now
+                # rather than after recover_s + guard_s on a solution it contradicts
+                self._ekf_source(int(self.cfg["ekf_source.normal_set"]), "GNSS back, consistent with the bound")
         elif passed and self.safety.active and self.health is not Health.OUTAGE:
             self._safety_end("GNSS fix fused")
 
