@@ -102,6 +102,7 @@ Emit = Callable[[str, Any], None]
 MODE_VALUE = {Health.NORMAL: 0.0, Health.OUTAGE: 1.0, Health.WAITING: 2.0, Health.RECOVERING: 3.0}
 
 MAX_BRIDGE_US = 1_000_000  # longest IMU gap predicted across (in nominal steps) during an outage
+RETURN_CONSISTENT_S = 0.5  # the returned receiver agrees with itself this long before a reset onto it
 
 SEV = {"emergency": 0, "alert": 1, "critical": 2, "error": 3, "warning": 4, "notice": 5, "info": 6, "debug": 7}
 
@@ -220,6 +221,10 @@ class Core:
         self.safety = SafetyNet(self._safety_config())
         self._next_integrity_log_us = 0
         self._refused_text_us: int | None = None  # sensor time of the last "GNSS refused" STATUSTEXT
+        # the receiver's own consistency at GNSS return: since when successive good-quality fixes agree with
+        # each other (the position moved as the previous fix's velocity says); a jammer's do not
+        self._consistent_since_us: int | None = None
+        self._prev_good_fix: GnssFix | None = None
         self._ekf_want: int | None = None
         self._ekf_acked: int | None = None
         self._ekf_pending: dict[str, Any] | None = None
@@ -621,13 +626,24 @@ class Core:
         for tr in d.transitions:
             self._transition(tr)
         if failures:
+            self._consistent_since_us = None
+            self._prev_good_fix = None
             return
+        self._track_consistency(fix)
         self.last_good_fix = fix
         f = self.filter
         if f is None or not f.initialized:
             self._try_initialize()
             return
         if not d.fuse:
+            return
+        held_s = 0.0 if self._consistent_since_us is None else (fix.t_us - self._consistent_since_us) * 1e-6
+        if self.health is Health.RECOVERING and held_s < RETURN_CONSISTENT_S:
+            # while GNSS recovers, nothing of a receiver that does not yet agree with itself (its positions
+            # moving as its velocities say) is fused, position or velocity: a jammer's instants of good
+            # quality figures carry positions up to 200 m off and false velocities (ArduPilot's SITL jammer
+            # with SIM_GPS1_VERR), and late in an outage the filter's grown P lets such a fix through the gate
+            self.counters["gnss_not_self_consistent"] += 1
             return
         ffix = self._fix_for_filter(fix, f)
         grace = self._grace_until_us is not None and fix.t_us < self._grace_until_us
@@ -649,6 +665,12 @@ class Core:
                 and self._position_refused(reports)):
             # the safety net's statistics: could the dead-reckoned estimate be as far off as this fix says?
             believable, why = self.safety.fix_believable(f.state(), ffix.pos_ned_m, self._fix_sigma_h_m(fix))
+            # and the receiver must agree with itself first: a jammer's random instants of good quality
+            # figures carry positions that jump by up to 200 m from one fix to the next
+            need_s = (RETURN_CONSISTENT_S if self.safety.vouching else float(self.cfg["outage.recover_s"]))
+            if believable and held_s < need_s:
+                believable, why = False, (f"{why}, but the receiver has agreed with itself for only {held_s:.1f} s "
+                                          f"of the {need_s:g} s needed")
             self.log.info("gnss_return_check", believable=believable, why=why, gate=detail)
             if not believable and (self._refused_text_us is None or fix.t_us - self._refused_text_us >= 10_000_000):
                 self._refused_text_us = fix.t_us  # said once, then every 10 s while it lasts
@@ -673,6 +695,26 @@ class Core:
             if r.source == "gnss_pos" and r.dim > 0:
                 return r.mode is Mode.OUTAGE or not (math.isfinite(r.nis) and r.nis <= self.gate(r.dim))
         return False
+
+    def _track_consistency(self, fix: GnssFix) -> None:
+        """Successive good-quality fixes agree when the position moved as the previous fix's velocity says,
+        within 3 sigma of their accuracies plus 1 m (hold-over: the fix time may be late by a step)."""
+        prev = self._prev_good_fix
+        self._prev_good_fix = fix
+        if fix.pos_ned_m is None:
+            self._consistent_since_us = None
+            return
+        ok = False
+        if prev is not None and prev.pos_ned_m is not None:
+            dt = (fix.t_us - prev.t_us) * 1e-6
+            vel = np.zeros(3) if prev.vel_ned_mps is None else np.nan_to_num(np.asarray(prev.vel_ned_mps, float))
+            if 0.0 < dt <= 1.0:
+                miss = float(np.hypot(*(fix.pos_ned_m[:2] - prev.pos_ned_m[:2] - vel[:2] * dt)))
+                ok = miss <= 3.0 * (self._fix_sigma_h_m(fix) + self._fix_sigma_h_m(prev)) + 1.0
+        if not ok:
+            self._consistent_since_us = fix.t_us
+        elif self._consistent_since_us is None:
+            self._consistent_since_us = prev.t_us if prev is not None else fix.t_us
 
     def _fix_sigma_h_m(self, fix: GnssFix) -> float:
         """The fix's horizontal 1-sigma: the receiver's own figure, floored as R is (filter.min_pos_sigma_m)."""
@@ -906,6 +948,10 @@ class Core:
         resumed = self.safety.end()
         self.log.info("safety_episode_end", reason=why, resumed=resumed)
         if resumed:
+            # the autopilot last heard an estimate before the silence, somewhere else: the first one after it
+            # is a reset, not a measurement error (reset_counter), however the filter came back to GNSS
+            self.reset_counter += 1
+            self._last_emit_pos = None
             self.text("notice", f"Nav: vouching again ({why})")
 
     def _stopped_vouching(self, why: str) -> None:

@@ -78,15 +78,15 @@ class TestNominalOutage:
         assert gaps.max() < 0.2  # no silence
 
     def test_returned_gnss_within_the_bound_is_taken_at_once(self) -> None:
-        """After 30 s of outage an overconfident filter (its P shrunk 100 x, as the real one was in SITL)
+        """After 30 s of outage an overconfident filter (its P shrunk 10^4 x, as the real one was in SITL)
         meets GNSS 30 m away: its gate refuses the fix, but the estimate could be that far off by the
-        growth bound, so the position is reset onto it within 1 s of the return, not after
-        outage.jump_after_s."""
+        growth bound, so the position is reset onto it within 1 s of the return (once the returned receiver
+        has agreed with itself for 0.5 s), not after outage.jump_after_s."""
         bench = Bench(peer=Peer(flight=Flight(outage_us=(OUT0, OUT1), gps_offset_after_m=(30.0, 0.0, 0.0))))
         bench.run(44.9)
         f = bench.core.filter
         assert f is not None
-        f.set_covariance(f.P * 0.01)
+        f.set_covariance(f.P * 1e-4)  # (the autopilot-IMU filter's own P is pessimistic: shrink it well below)
         bench.run(5.1)
         vpe = bench.vpe()
         before = [m for m in vpe if m.usec < OUT1]
@@ -96,6 +96,23 @@ class TestNominalOutage:
         assert abs(after[0].x - truth_n) < 1.5
         said = "".join(bench.peer.texts())  # STATUSTEXT comes in 50-character chunks
         assert "m off, within" in said and "the dead reckoning allows: position reset to it" in said
+
+
+class TestJammer:
+    def test_a_jammers_good_looking_fixes_never_reach_the_estimate(self) -> None:
+        """30 s of a jammer whose every third fix looks good (positions up to 200 m off, velocities 2 m/s off,
+        as ArduPilot's SITL jammer with SIM_GPS1_VERR): no reset onto any of them and no velocity of theirs
+        fused (the receiver does not agree with itself), so the estimate stays on the true track."""
+        bench = Bench(peer=Peer(flight=Flight(outage_us=(OUT0, OUT1), jam_like=True)))
+        bench.run(44.0)
+        vpe = [m for m in bench.vpe() if OUT0 <= m.usec < OUT1 - S]
+        assert len(vpe) > 500
+        err = [math.hypot(m.x - bench.peer.flight.pos(m.usec)[0], m.y - bench.peer.flight.pos(m.usec)[1])
+               for m in vpe]
+        assert max(err) < 3.0
+        assert len({m.reset_counter for m in vpe}) == 1
+        said = "".join(bench.peer.texts())
+        assert "GNSS back, checking" in said  # the good-looking fixes were seen, and refused
 
 
 class TestSpoofing:

@@ -64,6 +64,9 @@ class Flight:
     gps_silent: bool = False  # outage as silence instead of fix_type 1
     spoof_us: tuple[int, int] | None = None  # [start, end) sensor time with the position offset by spoof_offset_m
     spoof_offset_m: tuple[float, float, float] = (40.0, 0.0, 0.0)  # good quality figures throughout
+    # jammed like ArduPilot's SITL jammer with SIM_GPS1_VERR: inside the outage, one fix in three has good
+    # quality figures, a position up to 200 m off and a velocity 2 m/s off (a fixed pseudo-random sequence)
+    jam_like: bool = False
 
     def pos(self, t_us: int) -> np.ndarray:
         return np.array(self.vel_ned_mps) * (t_us - T0_US) * 1e-6
@@ -194,9 +197,14 @@ class Peer(asyncio.DatagramProtocol):
             pos = pos + np.array(f.gps_offset_after_m)
         if f.spoof_us is not None and f.spoof_us[0] <= fix_t_us < f.spoof_us[1]:
             pos = pos + np.array(f.spoof_offset_m)
-        lat, lon, alt = geodetic_from_ned(ref, pos, "ardupilot")
         vn, ve = f.vel_ned_mps[0], f.vel_ned_mps[1]
         bad = f.in_outage(fix_t_us)
+        if bad and f.jam_like and (fix_t_us // 200_000) % 3 == 0:
+            rng = np.random.default_rng(fix_t_us)
+            pos = pos + np.append(rng.uniform(-200.0, 200.0, 2), 0.0)
+            vn, ve = vn + rng.uniform(-2.0, 2.0), ve + rng.uniform(-2.0, 2.0)
+            bad = False
+        lat, lon, alt = geodetic_from_ned(ref, pos, "ardupilot")
         return self.mav.gps_raw_int_encode(
             fix_t_us, 1 if bad else 6, round(math.degrees(lat) * 1e7), round(math.degrees(lon) * 1e7),
             round(alt * 1000), 121, 200, round(math.hypot(vn, ve) * 100),
