@@ -70,7 +70,8 @@ class ApScenario:
     steps: tuple[Step, ...]
     params: dict[str, float]
     companion: dict[str, Any]
-    limits: Limits
+    limits: Limits  # the "must" figures (printed as met or missed by `sitl ardupilot`)
+    ci_limits: Limits  # what the CI test asserts today ([ci]; the [limits] when absent): see the mission's note
     sim_timeout_s: float
     source: str
 
@@ -116,8 +117,18 @@ def _params(d: Any, where: str) -> dict[str, float]:
     return out
 
 
+def _limits(lim: Any, where: str) -> Limits:
+    if not isinstance(lim, dict):
+        raise ApScenarioError(f"{where}: expected a table")
+    lim = {k: v for k, v in lim.items() if k != "note"}
+    _keys(lim, {"failsafe", "rms_m", "end_from_waypoint_m", "return_jump_m", "max_m", "failsafe_before_error_m"},
+          where)
+    return Limits(failsafe=bool(lim.get("failsafe", False)),
+                  **{k: _num(v, f"{where}.{k}") for k, v in lim.items() if k != "failsafe"})
+
+
 def parse_ap_scenario(data: dict[str, Any], source: str = "<mission>") -> ApScenario:
-    _keys(data, {"name", "description", "takeoff_alt_m", "params", "companion", "steps", "limits",
+    _keys(data, {"name", "description", "takeoff_alt_m", "params", "companion", "steps", "limits", "ci",
                  "sim_timeout_s"}, source)
     steps: list[Step] = []
     for i, raw in enumerate(data.get("steps", [])):
@@ -146,11 +157,8 @@ def parse_ap_scenario(data: dict[str, Any], source: str = "<mission>") -> ApScen
     if windows != ["start", "end"]:
         raise ApScenarioError(f"{source}: exactly one step with window = \"start\" and a later one with "
                               f"window = \"end\" are needed, got {windows}")
-    lim = data.get("limits", {})
-    _keys(lim, {"failsafe", "rms_m", "end_from_waypoint_m", "return_jump_m", "max_m",
-                "failsafe_before_error_m"}, f"{source}: limits")
-    limits = Limits(failsafe=bool(lim.get("failsafe", False)),
-                    **{k: _num(v, f"{source}: limits.{k}") for k, v in lim.items() if k != "failsafe"})
+    limits = _limits(data.get("limits", {}), f"{source}: limits")
+    ci_limits = _limits(data["ci"], f"{source}: ci") if "ci" in data else limits
     comp = data.get("companion", {})
     if not isinstance(comp, dict):
         raise ApScenarioError(f"{source}: companion: expected a table of \"section.key\" = value")
@@ -158,4 +166,5 @@ def parse_ap_scenario(data: dict[str, Any], source: str = "<mission>") -> ApScen
         name=str(data.get("name", Path(source).stem)), description=str(data.get("description", "")),
         takeoff_alt_m=_num(data.get("takeoff_alt_m", 15.0), f"{source}: takeoff_alt_m"), steps=tuple(steps),
         params=_params(data.get("params", {}), f"{source}: params"), companion=dict(comp), limits=limits,
+        ci_limits=ci_limits,
         sim_timeout_s=_num(data.get("sim_timeout_s", 400.0), f"{source}: sim_timeout_s"), source=source)

@@ -743,6 +743,9 @@ def run(args: argparse.Namespace) -> int:
     text = table(res.score)
     missed = check_limits(res.score, sc.limits)
     text += "\n" + ("mission limits: all met" if not missed else "mission limits missed: " + "; ".join(missed))
+    if sc.ci_limits != sc.limits:
+        ci = check_limits(res.score, sc.ci_limits)
+        text += "\n" + ("CI limits: all met" if not ci else "CI limits missed: " + "; ".join(ci))
     print(text)
     (out / f"{stem}.score.json").write_text(res.score.to_json())
     (out / f"{stem}.table.md").write_text(text + "\n")
