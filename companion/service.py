@@ -592,6 +592,8 @@ class Core:
                     fix = fix_from_geodetic(self.origin, g, self.convention)  # type: ignore[arg-type]
                     fails = quality_failures(fix, self.detector.cfg)
                     if fails:
+                        self._consistent_since_us = None  # a failed fix ends the receiver's self-consistency
+                        self._prev_good_fix = None
                         for tr in self.detector.on_fix(fix, fails).transitions:
                             self._transition(tr)
                 return
@@ -650,7 +652,13 @@ class Core:
         try:
             # just after a fresh start the filter converges (attitude, biases): fuse without the gate and
             # do not hold its own transient against the GNSS
-            reports = f.update_gnss(ffix, gate_nis=None if grace else self.gate(3))
+            # while GNSS recovers, a fix is fused whole or not at all until the receiver has agreed with itself
+            # for recover_s: before that, one whose position the gate refuses is not trusted for its velocity
+            # either (a jammer that holds a wandered position with good quality figures looks self-consistent
+            # for a moment, and its velocity is as false: SIM_GPS1_VERR); after it (a spoofer's steady offset)
+            # its velocity keeps the dead reckoning anchored while its position is held against the estimate
+            joint = self.health is Health.RECOVERING and held_s < float(self.cfg["outage.recover_s"])
+            reports = f.update_gnss(ffix, gate_nis=None if grace else self.gate(3), joint_gate=joint)
         except FilterFault as exc:
             self._filter_fault(exc)
             return

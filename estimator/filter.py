@@ -759,7 +759,7 @@ class NavFilter:
         self._x[M.ACC_B] = self._x[M.ACC_B] + d
 
     def update_gnss(
-        self, fix: GnssFix, *, gate_nis: float | None = None, dry_run: bool = False
+        self, fix: GnssFix, *, gate_nis: float | None = None, dry_run: bool = False, joint_gate: bool = False
     ) -> list[FusionReport]:
         """Fuse one GNSS fix (position with eq. (21), velocity with eq. (22)); reports ``[vel, pos]``.
 
@@ -767,7 +767,8 @@ class NavFilter:
         (``reason``: "absent", "no-fix", "stale", "outage", "gate", "dry-run", "not initialised",
         "non-finite"). A channel that is absent has empty arrays and NaN NIS. With ``pps`` and both
         channels fused, the mean update follows Fig. 9 (docs/estimator.md). ``dry_run`` computes the
-        innovations with the state, covariance and mode untouched.
+        innovations with the state, covariance and mode untouched. ``joint_gate`` (not in the paper): when
+        one channel fails the gate, the other is not fused either (reason "gate" for both).
         """
         chans: tuple[str, str] = ("gnss_vel", "gnss_pos")
         t = int(fix.t_us)
@@ -857,6 +858,10 @@ class NavFilter:
                 reason[ch] = "gate"
             else:
                 fused.append(ch)
+        if joint_gate and fused and len(fused) < len(cand) and any(reason.get(ch) == "gate" for ch in cand):
+            for ch in fused:
+                reason[ch] = "gate"
+            fused = []
         if fused:
             try:
                 final = res if fused == cand else run(fused)

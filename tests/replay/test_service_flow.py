@@ -39,7 +39,10 @@ class Run:
 def run() -> Run:
     async def main() -> Run:
         svc, log = await start_service(
-            ["outage.jump_after_s=3", "outage.recover_s=3", "ekf_source.guard_s=2", "output.odometry=true"]
+            # the MTi noise model: the peer's IMU is perfect, and with the autopilot-IMU model's (knowingly
+            # pessimistic) covariance the 30 m return offset of this flight would pass the gate after 10 s
+            ["outage.jump_after_s=3", "outage.recover_s=3", "ekf_source.guard_s=2", "output.odometry=true",
+             "filter.imu_class=mti"]
         )
         task = asyncio.create_task(svc.run())
         port = await wait_port(svc)
@@ -156,20 +159,23 @@ class TestOutage:
         assert run.peer.source_set == 1
 
     def test_switch_back_only_after_recovery(self, run: Run) -> None:
-        """The switch back to set 1 is sent after the estimate converged (jump taken, recover_s passed)."""
-        events = [e for e in run.log.events if e[1] in ("ekf_source_set", "filter_reset")]
-        names = [(e[1], e[2].get("set")) for e in events]
-        assert names.index(("filter_reset", None)) < names.index(("ekf_source_set", 1))
+        """The switch back to set 1 is sent after the estimate converged (the 30 m taken, by a reset or a fused
+        fix that the autopilot is told is a jump, then recover_s passed)."""
+        events = [e for e in run.log.events if e[1] in ("ekf_source_set", "filter_reset", "position_jump")]
+        names = [e[1] if e[1] != "ekf_source_set" else ("set", e[2].get("set")) for e in events]
+        taken = min(i for i, n in enumerate(names) if n in ("filter_reset", "position_jump"))
+        assert taken < names.index(("set", 1))
 
     def test_reset_counter_on_accepted_jump(self, run: Run) -> None:
-        """The 30 m disagreement is not blindly taken: after jump_after_s the estimate jumps, reset_counter+1."""
+        """The 30 m disagreement is not blindly taken: not before the returned receiver has agreed with itself
+        (0.5 s) and the gate or the timer accepts it; then the estimate jumps once, reset_counter + 1."""
         vpe = _vpe(run)
         before = [m.reset_counter for m in vpe if m.usec < OUT_END_US]
         after = [m for m in vpe if m.usec > OUT_END_US + 6_000_000]
         assert set(before) == {0}
         assert after[-1].reset_counter == 1
         fl = run.flight
-        early = [m for m in vpe if OUT_END_US < m.usec < OUT_END_US + 2_500_000]
+        early = [m for m in vpe if OUT_END_US < m.usec < OUT_END_US + 500_000]
         assert all(abs(m.x - fl.pos(m.usec)[0]) < 2.0 for m in early)  # not taken while unproven
         assert abs(after[-1].x - (fl.pos(after[-1].usec)[0] + 30.0)) < 1.0  # taken once proven
 
