@@ -70,6 +70,10 @@ class ReplayInput:
             out.update({"frames.lever_arm_x_m": x, "frames.lever_arm_y_m": y, "frames.lever_arm_z_m": z})
         if self.imu_class is not None:
             out["filter.imu_class"] = self.imu_class
+            if self.imu_class == "mti":
+                # the simulated MTi's own attitude output, relayed as ATTITUDE_QUATERNION by the scripted
+                # autopilot, which never fuses our estimate: an independent AHRS, fused as the paper does
+                out["filter.autopilot_attitude"] = "always"
         if self.gnss_latency_s is not None:
             out["inputs.gps_delay_s"] = self.gnss_latency_s
         return out
