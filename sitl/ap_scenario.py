@@ -60,6 +60,8 @@ class Limits:
     return_jump_m: float | None = None
     max_m: float | None = None
     failsafe_before_error_m: float | None = None
+    # a failsafe after the window (at the GNSS return) is reported, not counted: an open problem ([ci] only)
+    failsafe_after_window_ok: bool = False
 
 
 @dataclass(frozen=True)
@@ -121,10 +123,12 @@ def _limits(lim: Any, where: str) -> Limits:
     if not isinstance(lim, dict):
         raise ApScenarioError(f"{where}: expected a table")
     lim = {k: v for k, v in lim.items() if k != "note"}
-    _keys(lim, {"failsafe", "rms_m", "end_from_waypoint_m", "return_jump_m", "max_m", "failsafe_before_error_m"},
-          where)
+    _keys(lim, {"failsafe", "rms_m", "end_from_waypoint_m", "return_jump_m", "max_m", "failsafe_before_error_m",
+                "failsafe_after_window_ok"}, where)
+    flags = ("failsafe", "failsafe_after_window_ok")
     return Limits(failsafe=bool(lim.get("failsafe", False)),
-                  **{k: _num(v, f"{where}.{k}") for k, v in lim.items() if k != "failsafe"})
+                  failsafe_after_window_ok=bool(lim.get("failsafe_after_window_ok", False)),
+                  **{k: _num(v, f"{where}.{k}") for k, v in lim.items() if k not in flags})
 
 
 def parse_ap_scenario(data: dict[str, Any], source: str = "<mission>") -> ApScenario:

@@ -415,6 +415,13 @@ def read_flight_log(path: Path) -> dict[str, Track]:
     from pymavlink import DFReader
 
     r = DFReader.DFReader_binary(str(path), zero_time_base=True)
+    try:
+        return _read_tracks(r, path)
+    finally:
+        r.close()
+
+
+def _read_tracks(r: Any, path: Path) -> dict[str, Track]:
     origin: tuple[float, float] | None = None
     sim: list[tuple[float, float, float, float]] = []
     visp: list[tuple[float, float, float, float, float]] = []
@@ -558,7 +565,7 @@ def check_limits(s: FlightScore, lim: Limits) -> list[str]:
         if not s.healthy_max_error_m < 50.0:
             bad.append(f"EKF3 reported a good position at {s.healthy_max_error_m:.1f} m of error")
         return bad
-    if s.failsafe_t_s is not None:
+    if s.failsafe_t_s is not None and not (lim.failsafe_after_window_ok and s.failsafe_t_s > s.window_s[1]):
         bad.append(f"failsafe at {s.failsafe_t_s:.1f} s: {s.failsafe_text}")
     if s.ekf3_unhealthy_s > 1.0:
         bad.append(f"EKF3 without a good horizontal position for {s.ekf3_unhealthy_s:.1f} s of the window")

@@ -107,12 +107,18 @@ def test_online_and_offline_give_the_same_estimates(replay: ReplayResult) -> Non
     # GIVEN the online run above WHEN the same input is fed offline THEN every estimate matches
     off = run_offline(replay.inp)
     on_t, off_t = replay.estimates.t_us, off.estimates.t_us
-    assert len(replay.received) > 0 and len(on_t) == len(off_t)
-    assert np.array_equal(on_t, off_t)
-    np.testing.assert_allclose(replay.estimates.pos_ned_m, off.estimates.pos_ned_m, rtol=0, atol=1e-4)
+    # the spawned service is stopped when the replay ends: the last estimates in flight may not arrive
+    # (measured: up to ~2 s on a loaded machine). Every estimate that did must be the offline one, and the
+    # online run must reach past the outage and its recovery
+    n = len(on_t)
+    assert len(replay.received) > 0 and 0 < n <= len(off_t)
+    assert (off_t[-1] - on_t[-1]) * 1e-6 <= 5.0, (off_t[-1] - on_t[-1]) * 1e-6
+    assert on_t[-1] > max(b for _, b in replay.inp.outages) + 10_000_000
+    assert np.array_equal(on_t, off_t[:n])
+    np.testing.assert_allclose(replay.estimates.pos_ned_m, off.estimates.pos_ned_m[:n], rtol=0, atol=1e-4)
     # each start of the service begins reset_counter one above the last (persisted with the flight record,
     # which the offline core has not): the same changes at the same estimates, from different bases
-    on_rc, off_rc = replay.estimates.reset_counter, off.estimates.reset_counter
+    on_rc, off_rc = replay.estimates.reset_counter, off.estimates.reset_counter[:n]
     assert np.array_equal((on_rc - on_rc[0]) % 256, (off_rc - off_rc[0]) % 256)
 
 

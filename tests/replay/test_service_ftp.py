@@ -15,7 +15,7 @@ from typing import Any
 
 import pytest
 from pymavlink import mavutil
-from pymavlink.mavftp import MAVFTP, FtpError
+from pymavlink.mavftp import FtpError
 
 from companion.service import wait_until
 from tests.replay.test_service_peer import SPEED, Peer, fly, open_peer, start_service, wait_port
@@ -26,33 +26,37 @@ REPLY_WITHIN_S = 2.0
 
 
 def _ftp_session(gport: int) -> dict[str, Any]:
-    """What a ground station gets asking the companion (1/197) for the parameter file, a directory listing
-    and a file, as MAVProxy and QGroundControl do before PARAM_REQUEST_LIST."""
+    """What a ground station gets asking the companion (1/197) for the parameter file and a directory
+    listing, as MAVProxy and QGroundControl do before PARAM_REQUEST_LIST: FILE_TRANSFER_PROTOCOL requests
+    laid out as pymavlink's MAVFTP lays them out (its FTP_OP), sent with pymavlink's encoder, the replies
+    parsed from the wire. (MAVFTP's own client loop keeps a terminate-session handshake pending between
+    operations, which made the reply times it reports depend on its idle detection, not on the service.)"""
+    from pymavlink.mavftp import FTP_OP, OP_ListDirectory, OP_Nack, OP_OpenFileRO
+
     conn = mavutil.mavlink_connection(f"udpout:127.0.0.1:{gport}", source_system=255, source_component=190)
     out: dict[str, Any] = {}
     try:
         conn.mav.heartbeat_send(6, 8, 0, 0, 0)  # MAV_TYPE_GCS: the service learns where to answer
         conn.wait_heartbeat(timeout=5)
-        arrived: list[float] = []  # when each FTP reply reached the client (it then waits for link silence)
-        recv_match = conn.recv_match
-
-        def timed_recv_match(*args: Any, **kwargs: Any) -> Any:
-            m = recv_match(*args, **kwargs)
-            if m is not None and m.get_type() == "FILE_TRANSFER_PROTOCOL":
-                arrived.append(time.monotonic())
-            return m
-
-        conn.recv_match = timed_recv_match
-        ftp = MAVFTP(conn, target_system=1, target_component=197)
-        for what in ("get", "list"):
+        for seq, (what, opcode, path) in enumerate((("get", OP_OpenFileRO, "@PARAM/param.pck?withdefaults=1"),
+                                                     ("list", OP_ListDirectory, "/"))):
+            data = bytearray(path, "ascii")
+            op = FTP_OP(seq, 0, opcode, len(data), 0, 0, 0, data)
             t0 = time.monotonic()
-            if what == "get":
-                ftp.cmd_get(["@PARAM/param.pck?withdefaults=1", "-"])
-                ret = ftp.process_ftp_reply("OpenFileRO", timeout=5)
-            else:
-                ret = ftp.cmd_list(["/"])
-            replies = [t - t0 for t in arrived if t >= t0]
-            out[what] = (ret.error_code, replies[0] if replies else float("inf"))
+            packed = bytearray(op.pack())
+            conn.mav.file_transfer_protocol_send(0, 1, 197, list(packed + bytes(251 - len(packed))))
+            got: tuple[Any, float] = (FtpError.Fail, float("inf"))
+            while time.monotonic() - t0 < 5.0:
+                m = conn.recv_match(type="FILE_TRANSFER_PROTOCOL", blocking=True, timeout=0.2)
+                if m is None:
+                    continue
+                payload = bytes(m.payload)
+                reply_seq = payload[0] | payload[1] << 8
+                if reply_seq == seq + 1 and payload[5] == opcode:
+                    code = FtpError(payload[12]) if payload[3] == OP_Nack else FtpError.Success
+                    got = (code, time.monotonic() - t0)
+                    break
+            out[what] = got
     finally:
         conn.close()
     return out

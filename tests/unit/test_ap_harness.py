@@ -65,6 +65,9 @@ def test_limits() -> None:
     assert any("RMS" in m for m in check_limits(
         _score(companion=TrackScore(rms_m=2.5, max_m=3, end_m=3, return_jump_m=0.1, return_max_m=1)), lim))
     assert any("good horizontal position" in m for m in check_limits(_score(ekf3_unhealthy_s=5.0), lim))
+    after_ok = Limits(rms_m=2.0, failsafe_after_window_ok=True)
+    assert check_limits(_score(failsafe_t_s=36.0, failsafe_text="EKF"), after_ok) == []  # after the window
+    assert check_limits(_score(failsafe_t_s=12.0, failsafe_text="EKF"), after_ok) != []  # inside it
     fs = Limits(failsafe=True, failsafe_before_error_m=20.0)
     assert any("did not fail safe" in m for m in check_limits(_score(), fs))
     assert check_limits(_score(failsafe_t_s=12.0, ekf3_error_at_failsafe_m=8.0), fs) == []
