@@ -592,8 +592,7 @@ class Core:
                     fix = fix_from_geodetic(self.origin, g, self.convention)  # type: ignore[arg-type]
                     fails = quality_failures(fix, self.detector.cfg)
                     if fails:
-                        self._consistent_since_us = None  # a failed fix ends the receiver's self-consistency
-                        self._prev_good_fix = None
+                        self._forget_consistency()
                         for tr in self.detector.on_fix(fix, fails).transitions:
                             self._transition(tr)
                 return
@@ -628,8 +627,7 @@ class Core:
         for tr in d.transitions:
             self._transition(tr)
         if failures:
-            self._consistent_since_us = None
-            self._prev_good_fix = None
+            self._forget_consistency()
             return
         self._track_consistency(fix)
         self.last_good_fix = fix
@@ -703,6 +701,11 @@ class Core:
             if r.source == "gnss_pos" and r.dim > 0:
                 return r.mode is Mode.OUTAGE or not (math.isfinite(r.nis) and r.nis <= self.gate(r.dim))
         return False
+
+    def _forget_consistency(self) -> None:
+        """A fix that fails the quality checks ends the receiver's self-consistency."""
+        self._consistent_since_us = None
+        self._prev_good_fix = None
 
     def _track_consistency(self, fix: GnssFix) -> None:
         """Successive good-quality fixes agree when the position moved as the previous fix's velocity says,

@@ -26,6 +26,7 @@ import numpy as np
 
 from estimator import model as M
 from estimator.geodesy import EARTH_RATE_RADPS, WGS84_A_M, gravity_mps2
+from estimator.quaternion import xi_matrix
 from estimator.types import (
     AttitudeSample,
     FixType,
@@ -230,8 +231,7 @@ def _init_att_cov(q: FloatArray, sigma_tilt_rad: float, sigma_yaw_rad: float) ->
     if not math.isfinite(sigma_yaw_rad) or sigma_yaw_rad == sigma_tilt_rad:
         out: FloatArray = 0.25 * sigma_tilt_rad**2 * (np.eye(4) - np.outer(q, q))
         return out
-    w, x, y, z = (float(v) for v in q)
-    xi = np.array([[-x, -y, -z], [w, -z, y], [z, w, -x], [-y, x, w]])  # q ⊗ [0, v] = Ξ(q) v
+    xi = xi_matrix(q)
     c = M.dcm_batch(q[None, :])[0]
     s_body = c.T @ np.diag([sigma_tilt_rad**2, sigma_tilt_rad**2, sigma_yaw_rad**2]) @ c
     out = 0.25 * xi @ s_body @ xi.T

@@ -293,12 +293,11 @@ class Pilot:
         self.mav.set_position_target_local_ned_send(int(self.t_s * 1000), 1, 1, 1, 0b110111111000,
                                                     ned[0], ned[1], ned[2], 0, 0, 0, 0, 0, 0, 0, 0)
 
-    def wait_sim(self, dt_s: float, status: bool = True) -> None:
+    def wait_sim(self, dt_s: float) -> None:
         end = self.t_s + dt_s
         while self.t_s < end:
             self.pump()
-            if status:
-                self._status()
+            self._status()
 
     def wait_until(self, pred: Any, sim_timeout_s: float, what: str) -> None:
         end = self.t_s + sim_timeout_s
@@ -801,5 +800,4 @@ def rerun_record(work: Path, sets: list[str]) -> Track:
             core.on_message(m, host_us, "autopilot")
             core.tick(host_us)
     a = np.array(out) if out else np.zeros((0, 5))
-    rerun_record.counters = dict(core.counters)  # type: ignore[attr-defined]
     return Track(a[:, 0], a[:, 1:4], a[:, 4])

@@ -7,6 +7,7 @@ samples is exact: whatever the filter does beyond that is the filter's (here: th
 from __future__ import annotations
 
 import math
+from typing import Any
 
 import numpy as np
 from pymavlink.dialects.v20 import ardupilotmega as mav2
@@ -25,6 +26,12 @@ def vpe_times_s(bench: Bench) -> np.ndarray:
 def h_sigma_m(m: object) -> float:
     c = m.covariance  # type: ignore[attr-defined]
     return math.sqrt(c[0] + c[6])
+
+
+def horizontal_errors_m(bench: Bench, estimates: list[Any]) -> list[float]:
+    """Each estimate's horizontal distance from the scripted vehicle's true position at its time."""
+    truth = bench.peer.flight.pos
+    return [math.hypot(m.x - truth(m.usec)[0], m.y - truth(m.usec)[1]) for m in estimates]
 
 
 def companion_states(bench: Bench) -> set[int]:
@@ -107,8 +114,7 @@ class TestJammer:
         bench.run(44.0)
         vpe = [m for m in bench.vpe() if OUT0 <= m.usec < OUT1 - S]
         assert len(vpe) > 500
-        err = [math.hypot(m.x - bench.peer.flight.pos(m.usec)[0], m.y - bench.peer.flight.pos(m.usec)[1])
-               for m in vpe]
+        err = horizontal_errors_m(bench, vpe)
         assert max(err) < 3.0
         assert len({m.reset_counter for m in vpe}) == 1
         said = "".join(bench.peer.texts())
@@ -125,8 +131,7 @@ class TestSpoofing:
         vpe = bench.vpe()
         during = [m for m in vpe if sp0 <= m.usec < sp1]
         assert len(during) > 400
-        err = [math.hypot(m.x - bench.peer.flight.pos(m.usec)[0], m.y - bench.peer.flight.pos(m.usec)[1])
-               for m in during]
+        err = horizontal_errors_m(bench, during)
         assert max(err) < 3.0
         assert len({m.reset_counter for m in during}) == 1
         said = "".join(bench.peer.texts())
