@@ -93,7 +93,10 @@ def flown(tmp_path_factory: pytest.TempPathFactory) -> Flown:
         await asyncio.sleep(kill_after_s)
         procs["a"].send_signal(signal.SIGKILL)
         times["kill"] = time.monotonic()
-        procs["a"].wait()
+        await asyncio.to_thread(procs["a"].wait)
+        # What the killed service sent before it died may still sit in the autopilot's socket: let the
+        # autopilot read it, so that nothing it receives after "restart" can come from the first service.
+        await asyncio.sleep(0.3)
         tlogs_a.extend(sorted(rec.glob("*.tlog")))
         (rec / "service.log").rename(rec / "service-a.log")
         times["restart"] = time.monotonic()
