@@ -445,13 +445,15 @@ async def run_online(
     live: LiveStatus | None = None,
     progress: bool = True,
     faults: Any = None,
-    max_lag_s: float | None = None,
+    max_lag_s: float | None = 0.25,
 ) -> ReplayResult:
     """Play ``inp`` to a service at host:port; ``faults`` is a :class:`sitl.faults.FaultPlan` (or None).
 
     ``max_lag_s``: when this process falls behind the replay clock by more than that (wall seconds; a
     starved process on a loaded machine), sensor time pauses instead of the backlog going out in one
-    burst that the service's socket buffer would drop (long benchmarks). None: never pause.
+    burst that the service's socket buffer would drop. Measured on a loaded 2-core machine without the
+    pause: a 2.8 s and an 11.1 s (sensor time) hole in the IMU stream, which the service rightly took
+    for a stopped IMU. The pause changes no sample, only when it is sent. None: never pause.
     """
     loop = asyncio.get_running_loop()
     proto = ScriptedAutopilot(inp, on_rx=live.on_rx if live else None)
@@ -494,7 +496,7 @@ async def run_online(
         transport.close()
     if live:
         live.done()
-    extra: dict[str, Any] = {} if max_lag_s is None else {"paused_s": paused_s}
+    extra: dict[str, Any] = {"paused_s": paused_s}
     return finish(proto, player, faults, speed=speed, mode="online", **extra)
 
 
@@ -627,6 +629,11 @@ def run(args: argparse.Namespace) -> int:
     print()
     for k, p in paths.items():
         print(f"{k}: {p}")
+    paused_s = float(res.score.extra.get("paused_s", 0.0))
+    if paused_s > 0.0:
+        print(f"sitl replay: this player fell behind the replay clock and paused sensor time for {paused_s:.1f} s "
+              "(wall); no sample was dropped, but the wall-clock latencies include the machine's load",
+              file=sys.stderr)
     empty = [i for i, o in enumerate(res.score.outages, 1) if not math.isfinite(o.h_rms_m)]
     if empty:
         print(f"sitl replay: no estimate inside outage {', '.join(map(str, empty))}: nothing to score there",
