@@ -138,6 +138,7 @@ class ScriptedAutopilot(asyncio.DatagramProtocol):
         self.on_rx = on_rx
         self.clock: Callable[[], float] = time.monotonic  # receive stamps (offline: the virtual clock)
         self.rx_filter: Callable[[bytes], bool] | None = None  # sitl.faults: False drops the datagram (link lost)
+        self.last_estimate: tuple[float, int] | None = None  # (wall s, sensor µs) of the newest estimate
 
     # -- sending --------------------------------------------------------------------------------
     def connection_made(self, transport: asyncio.BaseTransport) -> None:
@@ -170,6 +171,8 @@ class ScriptedAutopilot(asyncio.DatagramProtocol):
                 continue
             rec = Received(wall, m)
             self.received.append(rec)
+            if m.get_type() == "VISION_POSITION_ESTIMATE":
+                self.last_estimate = (wall, int(m.usec))
             self.service_seen.set()
             self._answer(m)
             if self.on_rx is not None:
@@ -446,6 +449,7 @@ async def run_online(
     progress: bool = True,
     faults: Any = None,
     max_lag_s: float | None = 0.25,
+    max_service_behind_s: float | None = 2.0,
 ) -> ReplayResult:
     """Play ``inp`` to a service at host:port; ``faults`` is a :class:`sitl.faults.FaultPlan` (or None).
 
@@ -454,10 +458,22 @@ async def run_online(
     burst that the service's socket buffer would drop. Measured on a loaded 2-core machine without the
     pause: a 2.8 s and an 11.1 s (sensor time) hole in the IMU stream, which the service rightly took
     for a stopped IMU. The pause changes no sample, only when it is sent. None: never pause.
+
+    ``max_service_behind_s``: while the service's estimates flow (one within the last 0.5 s of wall time) but
+    lag more than this much sensor time behind what was sent, sensor time pauses until it catches up: a
+    starved service would otherwise overflow its socket and lose samples (measured: a 24.6 s IMU hole on an
+    overloaded machine). Not with ``faults`` (their time shifts and silences make the lag meaningless).
+    None: never wait.
     """
     loop = asyncio.get_running_loop()
     proto = ScriptedAutopilot(inp, on_rx=live.on_rx if live else None)
     transport, _ = await loop.create_datagram_endpoint(lambda: proto, remote_addr=(host, port))
+    raw = transport.get_extra_info("socket")
+    if raw is not None:
+        # as the service does (companion.links): a starved player must not lose what the service sent
+        # (measured on a loaded 2-core machine: 30 s of estimates gone with the default 208 KiB)
+        with contextlib.suppress(OSError):
+            raw.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 4 << 20)
     if faults:
         proto.transport = faults.wrap(transport, proto, speed=speed)
     player = Player(proto, faults)
@@ -477,6 +493,15 @@ async def run_online(
             due_us = player.t_start + int((time.monotonic() - wall0) * speed * 1e6)
             if player.next_us > due_us:
                 await asyncio.sleep(min(0.02, (player.next_us - due_us) / 1e6 / speed))
+                continue
+            last = proto.last_estimate
+            if (max_service_behind_s is not None and faults is None and last is not None
+                    and time.monotonic() - last[0] < 0.5 and player.next_us - last[1] > max_service_behind_s * 1e6):
+                t_wait = time.monotonic()
+                await asyncio.sleep(0.01)
+                waited_s = time.monotonic() - t_wait
+                wall0 += waited_s  # sensor time stands still while the service catches up
+                paused_s += waited_s
                 continue
             if max_lag_s is not None and due_us - player.next_us > max_lag_s * speed * 1e6:
                 lag_s = (due_us - player.next_us) / speed / 1e6
@@ -631,8 +656,8 @@ def run(args: argparse.Namespace) -> int:
         print(f"{k}: {p}")
     paused_s = float(res.score.extra.get("paused_s", 0.0))
     if paused_s > 0.0:
-        print(f"sitl replay: this player fell behind the replay clock and paused sensor time for {paused_s:.1f} s "
-              "(wall); no sample was dropped, but the wall-clock latencies include the machine's load",
+        print(f"sitl replay: sensor time paused for {paused_s:.1f} s (wall) while this player or the service "
+              "caught up; no sample was dropped, but the replay ran slower than --speed (a loaded machine?)",
               file=sys.stderr)
     empty = [i for i, o in enumerate(res.score.outages, 1) if not math.isfinite(o.h_rms_m)]
     if empty:
