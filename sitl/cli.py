@@ -21,6 +21,7 @@ COMMANDS = [
     ("analyze sensitivity", "sitl.analyze_sensitivity", "Monte Carlo sensitivity of eqs. (3)-(4), Fig. 3"),
     ("analyze divergence", "sitl.analyze_divergence", "Fig. 5/6: static integration vs random processes"),
     ("fuzz", "sitl.fuzz", "coverage-guided fuzzing of every parser"),
+    ("docs check", "sitl.docs_check", "re-run the commands behind the doc figures marked `<!-- check: ... -->`"),
 ]
 
 
