@@ -22,6 +22,7 @@ after the paragraph, table or code block that holds it::
 * VALUE must also be written in the block the marker follows (the lines up to the blank line above it),
   so the prose cannot be edited without the marker, nor the marker without the prose.
 * A marker whose command names ``../shared/`` when that folder is missing is skipped, with the reason.
+* A marker inside a fenced code block or inline code is an example, not a marker.
 """
 
 from __future__ import annotations
@@ -164,6 +165,9 @@ def parse_markers(path: Path, text: str | None = None) -> list[Marker]:
     for m in found:
         first = text.count("\n", 0, m.start())  # 0-based line of the marker's start
         last = text.count("\n", 0, m.end())
+        before = text[text.rfind("\n", 0, m.start()) + 1: m.start()]
+        if any(s <= first < e for s, e, _ in blocks) or before.count("`") % 2:  # an example, in code
+            continue
         # the scope: text before the marker on its line, then the block above up to a blank line
         scope = [(first + 1, lines[first][: m.start() - (text.rfind("\n", 0, m.start()) + 1)])]
         i = first - 1
@@ -255,6 +259,8 @@ def _python_code(code: str) -> Run:
         try:
             exec(compile(code, "<docs check>", "exec"), {"__name__": "__main__"})  # the docs' own code
             code_ = 0
+        except SystemExit as exc:
+            code_ = exc.code if isinstance(exc.code, int) else (0 if exc.code is None else 1)
         except Exception as exc:
             return Run(out.getvalue(), None, 1, time.perf_counter() - t0, f"{type(exc).__name__}: {exc}")
     data: Any = None
