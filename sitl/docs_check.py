@@ -361,11 +361,11 @@ def check(markers: Iterable[Marker], *, quick: bool = False, root: Path = ROOT,
             line = _figure_line(mk, e.value_text)
             where = f"{rel}:{line or mk.line}"
             tol = f"{e.tol:.3g}"
+            if line is None and e.field != "exit":  # an exit code is not a figure of the doc; checked unrun too
+                report.rows.append(Row(where, no, e.field, e.value_text, "", tol, "NOT IN DOC"))
+                continue
             if skip or run is None:
                 report.rows.append(Row(where, no, e.field, e.value_text, "", tol, skip or "skipped"))
-                continue
-            if line is None and e.field != "exit":  # an exit code is not a figure of the doc
-                report.rows.append(Row(where, no, e.field, e.value_text, "", tol, "NOT IN DOC"))
                 continue
             if run.error or (run.exit_code != 0 and not wants_exit):
                 why = run.error or f"exit {run.exit_code}: {run.text.strip().splitlines()[-1:] or ''}"

@@ -22,7 +22,8 @@ SCENARIO = "hover-jam15"
 SPEED = 4.0
 # Set from the measured figure with margin (docs/replay.md): on hover-jam15 seed 2, with the vehicle's lever
 # arm configured, the service measured 0.59 m RMS and 1.30 m at the end of the 15 s outage, 0.02 m
-# horizontal and 0.03 m vertical in normal periods (2026-12-13).
+# horizontal and 0.03 m vertical in normal periods (2026-12-13); on 2026-12-17 the offline replay of the same
+# input (the same estimates) gave 0.69 m, 1.31 m and 0.02 m (docs/replay.md, re-run by `sitl docs check`).
 MAX_OUTAGE_H_RMS_M = 1.5
 MAX_OUTAGE_H_END_M = 3.0
 MAX_NORMAL_H_RMS_M = 0.25

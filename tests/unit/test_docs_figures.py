@@ -65,6 +65,14 @@ def test_a_figure_edited_without_its_marker_is_reported(tmp_path: Path) -> None:
     assert [r.verdict for r in report.rows] == ["NOT IN DOC"]
 
 
+def test_a_slow_figure_is_still_tied_to_its_text_when_not_run(tmp_path: Path) -> None:
+    """--quick does not run a `check slow:` command, but a figure missing from the text is reported anyway."""
+    page = _page(tmp_path, f"The acceleration explains 96.6 % of it.\n<!-- check slow: {SENSITIVITY} = 96.5 % -->\n")
+    report = check(parse_markers(page), root=tmp_path, quick=True)
+    assert [r.verdict for r in report.rows] == ["NOT IN DOC"]
+    assert report.commands == [(SENSITIVITY.partition(" | ")[0], None)]  # not run
+
+
 def test_one_run_feeds_stacked_markers_and_exit_codes_are_checked(tmp_path: Path) -> None:
     page = _page(tmp_path, "| acc | 0.969 |\n| att | 0.028 |\n\n"
                  "<!-- check: sitl analyze sensitivity | /north: attitude \\S+, acceleration ([0-9.]+)/ = 0.969 -->\n"
