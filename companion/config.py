@@ -245,6 +245,10 @@ SCHEMA: tuple[Key, ...] = (
     Key("filter", "init_yaw_sigma_rad", float, 0.35, "rad",
         "1-sigma of the heading the filter starts from (an autopilot's compass heading on the ground can be "
         "10 deg off); 0 = preset (the attitude sigma)", 0, 3.2, param="NAV_INIT_YSIG"),
+    Key("filter", "rate_hz", float, 100.0, "Hz",
+        "filter step rate (sensor time): faster IMU input is integrated into delta-angle/delta-velocity "
+        "increments with coning and sculling corrections, one filter step per period; input at or below this "
+        "rate is filtered sample by sample (docs/estimator.md, IMU increments)", 10, 1000),
     Key("filter", "gps_velocity", str, "horizontal", "",
         "GPS_RAW_INT velocity: horizontal (vel/cog fused; the vertical component, which GPS_RAW_INT does not "
         "carry, is fused as unknown: no information) or none (position only)", choices=("horizontal", "none")),

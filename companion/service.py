@@ -22,7 +22,9 @@ Behaviour (issue 4; protocols.md sections 1, 2 and 6):
   autopilot is ArduPilot, ``wgs84`` otherwise (PX4's map projection is close to the exact tangent
   plane at short range).
 - The filter is initialised from the first good fix and the latest attitude; it predicts on every
-  IMU sample, fuses ATTITUDE(_QUATERNION) and each new GPS fix (de-duplicated on ``time_usec``)
+  IMU sample (input faster than ``filter.rate_hz``: on one delta-angle/delta-velocity increment per filter
+  step, ``estimator.imu_deltas``; estimates are then emitted at the end of a step), fuses
+  ATTITUDE(_QUATERNION) and each new GPS fix (de-duplicated on ``time_usec``)
   through a chi-square gate. GPS_RAW_INT has only horizontal velocity (vel, cog): with
   ``filter.gps_velocity = "horizontal"`` its vertical component is set to the filter's own predicted
   vertical velocity (a zero innovation: no information), with ``"none"`` only the position is fused.
@@ -84,6 +86,7 @@ from companion.safety import SafetyConfig, SafetyNet
 from companion.timebase import TimeMapper, UnixMapper
 from estimator.filter import FilterConfig, FilterFault, NavFilter
 from estimator.geodesy import Origin, fix_from_geodetic
+from estimator.imu_deltas import DeltaAccumulator
 from estimator.integrity import MonitorLimits, horizontal_sigma
 from estimator.types import (
     AttitudeSample,
@@ -203,6 +206,9 @@ class Core:
         # estimator
         self.fcfg = filter_config_from(cfg)
         self.filter: NavFilter | None = None
+        # IMU front end: input faster than filter.rate_hz becomes one coning/sculling-corrected increment per
+        # filter step; slower input goes through sample by sample (the filter's time is always its step start)
+        self.imu_acc = self._new_accumulator()
         # a restarted service must not repeat the killed one's counter, or the autopilot cannot see the
         # discontinuity: the service passes a per-start value (companion.service.next_reset_counter)
         self.reset_counter = int(reset_counter_start) % 256
@@ -297,7 +303,13 @@ class Core:
         returns to the preset's value), with the origin this core has learned."""
         return filter_config_from(cfg).replace(origin_lat_rad=self.fcfg.origin_lat_rad)
 
+    def _new_accumulator(self) -> DeltaAccumulator:
+        return DeltaAccumulator(max(1, round(1e6 / float(self.cfg["filter.rate_hz"]))))
+
     def _config_changed(self, path: str) -> None:
+        if path == "filter.rate_hz":
+            # the open step is dropped: the next sample is held over it (at most one step, as per sample)
+            self.imu_acc = self._new_accumulator()
         self.detector.cfg = self._outage_config()
         self.safety.cfg = self._safety_config()
         if path == "outage.gate_probability":
@@ -469,9 +481,11 @@ class Core:
                 return
         self._imu_back_run = 0
         gap_us = 0 if self.last_imu_us is None else s.t_us - self.last_imu_us
+        lost = False
         if gap_us > 0:
             if self._imu_dt_us > 0 and gap_us > 1.8 * self._imu_dt_us:
                 self.counters["imu_gap"] += 1  # samples lost on the way (or the autopilot skipped some)
+                lost = True
             else:
                 self._imu_dt_us = gap_us if self._imu_dt_us <= 0 else 0.95 * self._imu_dt_us + 0.05 * gap_us
         self.last_imu_us = s.t_us
@@ -491,20 +505,36 @@ class Core:
         self._origin_fallback(s.t_us)
         if f is None or not f.initialized:
             self._try_initialize()
+            if self.filter is not None and self.filter.initialized:
+                self.imu_acc.start(s)  # the filter starts at this sample: so does its first step
             return
+        acc = self.imu_acc
+        step: ImuSample | None = s
         try:
-            if big_gap:
-                if self.health is Health.NORMAL or gap_us > MAX_BRIDGE_US:
-                    # GNSS is trusted (or the gap is too long to bridge): start again from the next fix
-                    # (one taken after the gap) rather than predict blind across it
-                    self.counters["imu_gap_restart"] += 1
-                    self._drop_filter(f"IMU gap of {gap_us / 1e6:.2f} s")
-                    self.last_good_fix = None
-                    return
-                # an outage, no GNSS to start from: bridge a short gap (held sample, nominal steps)
-                self._bridge_gap(f, s, gap_us)
-            f.predict(s)
+            if lost or big_gap:
+                # a hole in the stream: the open step ends at the last sample before it (its measured motion
+                # kept), and the sample after it enters the filter alone, as per sample (held over the hole;
+                # the filter's own gap rules apply), the next step starting there
+                partial = acc.flush()
+                if partial is not None:
+                    f.predict(partial)
+                acc.start(s)
+                if big_gap:
+                    if self.health is Health.NORMAL or gap_us > MAX_BRIDGE_US:
+                        # GNSS is trusted (or the gap is too long to bridge): start again from the next fix
+                        # (one taken after the gap) rather than predict blind across it
+                        self.counters["imu_gap_restart"] += 1
+                        self._drop_filter(f"IMU gap of {gap_us / 1e6:.2f} s")
+                        self.last_good_fix = None
+                        return
+                    # an outage, no GNSS to start from: bridge a short gap (held sample, nominal steps)
+                    self._bridge_gap(f, s, gap_us)
+            else:
+                step = acc.push(s)  # the sample itself when it goes through, or a finished increment, or None
+            if step is not None:
+                f.predict(step)
         except FilterFault as exc:
+            acc.restart()  # the filter stayed where it was: the next sample is held back to there
             self._filter_fault(exc)
             return
         if self.safety.active:
@@ -514,7 +544,8 @@ class Core:
             self._switch_back_due_us = None
             if self.health is Health.NORMAL and self.ekf_switching:
                 self._ekf_source(int(self.cfg["ekf_source.normal_set"]), "GNSS trusted again")
-        self._maybe_emit(s.t_us, host_us)
+        if step is not None:
+            self._maybe_emit(s.t_us, host_us)  # a step ends at this sample: estimates keep its time stamp
 
     def _bridge_gap(self, f: NavFilter, s: ImuSample, gap_us: int) -> None:
         """Predict across an IMU gap in nominal steps with the sample after it held (zero-order hold)."""
@@ -851,6 +882,7 @@ class Core:
         if self.filter is not None:
             self.log.warning("filter_dropped", reason=why)
         self.filter = None
+        self.imu_acc.restart()
         self._next_emit_us = None
 
     def _reset_filter(self, fix: GnssFix | None, why: str) -> None:
