@@ -5,8 +5,11 @@ ATTITUDE_QUATERNION, GPS_RAW_INT, HEARTBEAT, SYSTEM_TIME from a level constant-v
 measures, printing the figures:
 
 - latency: wall time from sending an IMU message to receiving the VISION_POSITION_ESTIMATE stamped with
-  that sample's time (p50 / p99 / max), at 100 Hz and 400 Hz input, in real time;
-- CPU: the service process's user+system CPU as % of one core during the 100 Hz real-time run;
+  that sample's time (p50 / p99 / max), at 100, 200 and 400 Hz input, in real time, each with the filter
+  stepping per sample (filter.rate_hz = input rate, the path before issue 16) and, above 100 Hz, with the
+  filter at 100 Hz on IMU increments (the default), side by side;
+- CPU: the service process's user+system CPU as % of one core during each real-time run, with the load
+  average beside it (the machine's other work shares its cores);
 - throughput: the highest replay speed-up of a 100 Hz stream (default configuration, 30 Hz estimates)
   at which no IMU sample is lost (the service's own ``imu_gap`` and queue-drop counters, read from its
   ``service_stop`` log line, stay 0), the estimates keep their rate in sensor time and the service does not
@@ -18,6 +21,7 @@ measures, printing the figures:
   ``link.gcs_forward_hz`` and with the filter off (empty: everything forwarded, as before issue 17).
 
 Goals (issue 4): p99 < 2 ms at 100 Hz; 400 Hz sustained; 10x replay without drops; < 10 % CPU at 100 Hz.
+Goal (issue 16): 400 Hz input with the filter at 100 Hz: <= 5 % of a core, p99 <= 2 ms, no dropped input.
 Goal (issue 17): <= 3 kB/s on the GCS link with the default filter (a 57,600-baud radio carries ~5.7 kB/s).
 """
 
@@ -286,15 +290,22 @@ def run(args: argparse.Namespace) -> int:
     print("sitl bench service: the real `companion run` process over loopback UDP")
     print("latency: IMU message sent -> VISION_POSITION_ESTIMATE received (loopback, both processes), and")
     print("inside the service (datagram arrival -> estimate sent, from its own service_stop figures)")
-    print(f"{'input':>10} {'p50 ms':>8} {'p99 ms':>8} {'max ms':>8} {'CPU %':>7} {'estimates':>10} "
-          f"{'in-svc p50':>11} {'in-svc p99':>11}")
-    for rate in (100.0, 400.0):
-        sets = [f"inputs.imu_rate_hz={rate:g}"]
-        r = asyncio.run(_run(rate, secs, 1.0, sets, box, tmp))
-        cpu = f"{r['cpu_pct']:7.1f}" if "cpu_pct" in r else "      -"
-        print(f"{rate:>7.0f} Hz {r.get('p50_ms', math.nan):8.3f} {r.get('p99_ms', math.nan):8.3f} "
-              f"{r.get('max_ms', math.nan):8.2f} {cpu} {int(r['estimates']):>10} "
-              f"{r.get('in_p50_ms', math.nan):11.3f} {r.get('in_p99_ms', math.nan):11.3f}")
+    print("per sample = the filter steps on every IMU sample (filter.rate_hz = input rate, the path before issue 16);")
+    print("increments = the filter at 100 Hz on delta-angle/delta-velocity increments (filter.rate_hz = 100, default);")
+    print("at 100 Hz input both are the same path. CPU: the service process, % of one core; load: 1-min load average")
+    print(f"{'input':>10} {'path':>11} {'p50 ms':>8} {'p99 ms':>8} {'max ms':>8} {'CPU %':>7} {'estimates':>10} "
+          f"{'in-svc p50':>11} {'in-svc p99':>11} {'drops':>6} {'load':>6}")
+    for rate in (100.0, 200.0, 400.0):
+        paths = (("per sample", rate),) if rate <= 100.0 else (("per sample", rate), ("increments", 100.0))
+        for label, filter_hz in paths:
+            sets = [f"inputs.imu_rate_hz={rate:g}", f"filter.rate_hz={filter_hz:g}"]
+            r = asyncio.run(_run(rate, secs, 1.0, sets, box, tmp))
+            cpu = f"{r['cpu_pct']:7.1f}" if "cpu_pct" in r else "      -"
+            drops = r.get("queue_dropped", math.nan) + r.get("imu_gap", math.nan)
+            print(f"{rate:>7.0f} Hz {label:>11} {r.get('p50_ms', math.nan):8.3f} {r.get('p99_ms', math.nan):8.3f} "
+                  f"{r.get('max_ms', math.nan):8.2f} {cpu} {int(r['estimates']):>10} "
+                  f"{r.get('in_p50_ms', math.nan):11.3f} {r.get('in_p99_ms', math.nan):11.3f} {drops:>6.0f} "
+                  f"{os.getloadavg()[0]:>6.2f}")
     p50e, p99e = asyncio.run(_echo_baseline(min(secs, 5.0), 100.0))
     print(f"{'UDP echo':>10} {p50e:8.3f} {p99e:8.3f}   (a trivial echo process: this machine's own noise)")
     print(f"load average: {os.getloadavg()[0]:.2f} on {os.cpu_count()} cores")

@@ -43,22 +43,23 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--seed", type=int, default=0)
 
 
-def _stream(seconds: float, seed: int) -> tuple[list[Any], dict[int, Any]]:
-    """A gently manoeuvring vehicle: IMU samples at 100 Hz and GNSS fixes (pos+vel) at 10 Hz."""
+def _stream(seconds: float, seed: int, rate_hz: float = 100.0) -> tuple[list[Any], dict[int, Any]]:
+    """A gently manoeuvring vehicle: IMU samples at ``rate_hz`` (100) and GNSS fixes (pos+vel) at 10 Hz."""
     import numpy as np
 
     from estimator.types import GnssFix, ImuSample
 
     rng = np.random.default_rng(seed)
-    n = int(round(seconds * 100))
-    t = np.arange(1, n + 1) * 0.01
+    n = int(round(seconds * rate_hz))
+    t = np.arange(1, n + 1) * (1.0 / rate_hz)
     acc = np.stack([0.3 * np.sin(0.4 * t), 0.2 * np.cos(0.3 * t), -9.80665 + 0.1 * np.sin(0.7 * t)], axis=1)
     gyro = np.stack([0.05 * np.sin(0.5 * t), 0.04 * np.cos(0.4 * t), 0.1 * np.ones_like(t)], axis=1)
     acc += 0.2 * rng.standard_normal((n, 3))
     gyro += 0.02 * rng.standard_normal((n, 3))
     imu = [ImuSample(int(round(ti * 1e6)), acc[k], gyro[k]) for k, ti in enumerate(t)]
     gnss = {}
-    for k in range(9, n, 10):
+    per_fix = int(round(rate_hz / 10.0))
+    for k in range(per_fix - 1, n, per_fix):
         gnss[k] = GnssFix(imu[k].t_us, rng.standard_normal(3), 0.2 * rng.standard_normal(3), hdop=0.9, vdop=1.3)
     return imu, gnss
 
@@ -192,5 +193,38 @@ def run(args: argparse.Namespace) -> int:
         print(f"{name:<34} {proj:>10.0f} {fp:>10.0f} {proj / fp:>8.1f} {dp:>8.1e}")
     proj, fp = results["default (FilterConfig())"]
     product = results["product (22 states)"][0]
-    print(f"speed: project={proj:.0f} filterpy={fp:.0f} ratio={proj / fp:.1f} product={product:.0f}")
+    print()
+    print("product filter, 400 Hz IMU input (GNSS 10 Hz): input samples per CPU second and CPU per sample")
+    imu4, gnss4 = _stream(min(args.seconds, 20.0), args.seed, rate_hz=400.0)
+    per_sample = _time_project(FilterConfig(), imu4, gnss4)[0]
+    increments = _time_increments(FilterConfig(), imu4, gnss4, step_us=10_000)
+    for label, rate in (("per sample (filter at 400 Hz)", per_sample), ("increments (filter at 100 Hz)", increments)):
+        print(f"{label:<34} {rate:>10.0f} samples/s {1e6 / rate:>8.1f} us/sample")
+    print(f"speed: project={proj:.0f} filterpy={fp:.0f} ratio={proj / fp:.1f} product={product:.0f} "
+          f"product_400hz_per_sample={per_sample:.0f} product_400hz_increments={increments:.0f}")
     return 0
+
+
+def _time_increments(cfg: Any, imu: list[Any], gnss: dict[int, Any], step_us: int) -> float:
+    """Input samples per CPU second through ``estimator.imu_deltas`` with the filter at 1/step_us."""
+    import numpy as np
+
+    from estimator.filter import NavFilter
+    from estimator.imu_deltas import DeltaAccumulator
+
+    f = NavFilter(cfg)
+    f.initialize(0, np.zeros(3), np.zeros(3), np.array([1.0, 0.0, 0.0, 0.0]))
+    acc = DeltaAccumulator(step_us)
+    predict, update, push = f.predict, f.update_gnss, acc.push
+    t0 = time.process_time()
+    for k, s in enumerate(imu):
+        step = push(s)
+        if step is not None:
+            predict(step)
+        fix = gnss.get(k)
+        if fix is not None:
+            update(fix)
+    el = time.process_time() - t0
+    if not np.isfinite(f.x).all() or abs(f.imu_steps - len(imu) * 2_500 / step_us) > 2:
+        raise RuntimeError("the filter did not step at the filter rate")
+    return len(imu) / el
