@@ -16,7 +16,7 @@ from estimator.filter import FilterConfig, NavFilter
 from estimator.geodesy import earth_rate_ned_radps, fix_from_geodetic
 from estimator.imu_deltas import DeltaAccumulator
 from estimator.quaternion import dcm_from_quat, quat_conj, quat_log, quat_multiply
-from estimator.types import FloatArray, ImuSample
+from estimator.types import FloatArray, GnssFix, ImuSample
 
 RATE_HZ = 400.0
 DT_US = 2_500
@@ -125,7 +125,7 @@ class TestSculling:
         assert err["samples_100hz"] > 1e-3
 
 
-def _run_filter(imu: list[ImuSample], fixes: dict[int, object], via_accumulator: bool) -> NavFilter:
+def _run_filter(imu: list[ImuSample], fixes: dict[int, GnssFix], via_accumulator: bool) -> NavFilter:
     """NavFilter over a stream with GNSS updates at their sample index; optionally through the front end."""
     f = NavFilter(FilterConfig())
     s0 = imu[0]
@@ -138,14 +138,14 @@ def _run_filter(imu: list[ImuSample], fixes: dict[int, object], via_accumulator:
             f.predict(step)
         fix = fixes.get(k)
         if fix is not None:
-            f.update_gnss(fix)  # type: ignore[arg-type]
+            f.update_gnss(fix)
     return f
 
 
 class TestEqualRates:
     """Input not faster than filter.rate_hz: the filter gets exactly the samples it got before."""
 
-    def _check_same(self, imu: list[ImuSample], fixes: dict[int, object]) -> None:
+    def _check_same(self, imu: list[ImuSample], fixes: dict[int, GnssFix]) -> None:
         a = _run_filter(imu, fixes, via_accumulator=False)
         b = _run_filter(imu, fixes, via_accumulator=True)
         assert a.imu_steps == b.imu_steps > 0.99 * (len(imu) - 1)
@@ -165,7 +165,7 @@ class TestEqualRates:
         fixes = {t_index[g.t_us]: fix_from_geodetic(inp.origin, g, "wgs84") for g in inp.gnss
                  if g.t_us in t_index}
         assert len(fixes) > 500
-        self._check_same(imu, fixes)  # type: ignore[arg-type]
+        self._check_same(imu, fixes)
 
     @pytest.mark.skipif(not LOG171.exists(), reason="the shared flight logs are not here")
     def test_real_log(self) -> None:
