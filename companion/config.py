@@ -288,6 +288,10 @@ SCHEMA: tuple[Key, ...] = (
         param="NAV_OUT_RATE"),
     Key("output", "vision_position", bool, True, "", "send VISION_POSITION_ESTIMATE"),
     Key("output", "vision_speed", bool, True, "", "send VISION_SPEED_ESTIMATE"),
+    Key("output", "speed_max_sigma_mps", float, 0.0, "m/s",
+        "send VISION_SPEED_ESTIMATE only while the horizontal velocity sigma we would send is at most this "
+        "(ArduPilot ignores that message's covariance and fuses it at VISO_VEL_M_NSE); 0: always",
+        0, 100),
     Key("output", "odometry", bool, False, "",
         "send ODOMETRY (ArduPilot: LOCAL_FRD/BODY_FRD; PX4: LOCAL_NED/BODY_FRD)"),
     Key("output", "attitude_sigma_floor_rad", float, 0.01, "rad",

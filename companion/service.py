@@ -220,6 +220,7 @@ class Core:
         self._next_emit_us: int | None = None
         self._grace_until_us: int | None = None
         self._last_emit_pos: np.ndarray | None = None
+        self._speed_held = False  # VISION_SPEED_ESTIMATE held back (output.speed_max_sigma_mps)
         self._last_emit_tv: tuple[int, np.ndarray] = (0, np.zeros(3))
         self.estimates_sent = 0
         # health and source sets
@@ -1132,6 +1133,20 @@ class Core:
         )
         quality = 100 if self.health is Health.NORMAL else (50 if judged.vouch else 1)
         sent = self.safety.inflated(st, judged) if self.safety.active else st
+        speed_max = float(self.cfg["output.speed_max_sigma_mps"])
+        if out.vision_speed and speed_max > 0.0:
+            # ArduPilot fuses VISION_SPEED_ESTIMATE at VISO_VEL_M_NSE whatever covariance it carries: a
+            # velocity we cannot vouch for to this sigma is not sent at all (the position, whose covariance
+            # it does read, goes on)
+            vel_sigma_mps = horizontal_sigma(sent.vel_cov_ned_m2ps2)
+            held = vel_sigma_mps > speed_max
+            if held != self._speed_held:
+                self._speed_held = held
+                self.log.info("vision_speed_held" if held else "vision_speed_resumed",
+                              vel_sigma_mps=round(vel_sigma_mps, 2), limit_mps=speed_max)
+            if held:
+                self.counters["vision_speed_held"] += 1
+                out = dataclasses.replace(out, vision_speed=False)
         for m in self.enc.estimate(sent, self.reset_counter, out, quality):
             self.emit("autopilot", m)
         self.estimates_sent += 1
