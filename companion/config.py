@@ -288,6 +288,10 @@ SCHEMA: tuple[Key, ...] = (
         param="NAV_OUT_RATE"),
     Key("output", "vision_position", bool, True, "", "send VISION_POSITION_ESTIMATE"),
     Key("output", "vision_speed", bool, True, "", "send VISION_SPEED_ESTIMATE"),
+    Key("output", "max_latency_s", float, 0.25, "s",
+        "an estimate that would leave more than this after the input that made it arrived (an overloaded "
+        "computer working through a backlog) is not sent, counted and said; 0: no limit",
+        0, 10),
     Key("output", "speed_max_sigma_mps", float, 0.0, "m/s",
         "send VISION_SPEED_ESTIMATE only while the horizontal velocity sigma we would send is at most this "
         "(ArduPilot ignores that message's covariance and fuses it at VISO_VEL_M_NSE); 0: always",

@@ -103,6 +103,9 @@ Emit = Callable[[str, Any], None]
 
 # NAMED_VALUE_FLOAT "MODE" values (read by sitl.replay's live status)
 MODE_VALUE = {Health.NORMAL: 0.0, Health.OUTAGE: 1.0, Health.WAITING: 2.0, Health.RECOVERING: 3.0}
+# what Service._emit holds back when it would leave too late (output.max_latency_s)
+ESTIMATE_IDS = frozenset({mav2.MAVLINK_MSG_ID_VISION_POSITION_ESTIMATE, mav2.MAVLINK_MSG_ID_VISION_SPEED_ESTIMATE,
+                          mav2.MAVLINK_MSG_ID_ODOMETRY})
 
 MAX_BRIDGE_US = 1_000_000  # longest IMU gap predicted across (in nominal steps) during an outage
 RETURN_CONSISTENT_S = 0.5  # the returned receiver agrees with itself this long before a reset onto it
@@ -1423,6 +1426,7 @@ class Service:
         self._setup_security()
         self.sources: list[Any] = []
         self._rx_host_us = 0
+        self._stale = False  # estimates held back as too late (output.max_latency_s)
         self.latency_us: deque[int] = deque(maxlen=100_000)
         self.rx_messages = 0
         self.parse_errors = 0
@@ -1486,9 +1490,27 @@ class Service:
             self._send(target, buf)
 
     def _emit(self, dest: str, msg: Any) -> None:
-        if self._rx_host_us and msg.get_msgId() == mav2.MAVLINK_MSG_ID_VISION_POSITION_ESTIMATE:
+        mid = msg.get_msgId()
+        if self._rx_host_us and mid in ESTIMATE_IDS:
             # input-to-output latency inside the process: from the datagram's arrival to this send
-            self.latency_us.append(time.monotonic_ns() // 1000 - self._rx_host_us)
+            lat_us = time.monotonic_ns() // 1000 - self._rx_host_us
+            limit_us = int(float(self.cfg["output.max_latency_s"]) * 1e6)
+            if limit_us > 0 and lat_us > limit_us:
+                # measured on ArduPilot SITL with the machine overloaded: estimates 0.6 s late (p99) and EKF3
+                # failed safe 15.7 m off; a stale estimate is not sent, the autopilot's own checks then act
+                self.core.counters["stale_estimate"] += 1
+                if not self._stale:
+                    self._stale = True
+                    self.log.warning("stale_estimates", latency_ms=round(lat_us / 1000, 1),
+                                     limit_ms=round(limit_us / 1000, 1))
+                    self.core.text("warning", f"Nav: estimates {lat_us / 1e6:.2f} s late (computer overloaded), "
+                                              "not sent")
+                return
+            if self._stale:
+                self._stale = False
+                self.log.info("stale_estimates_end", latency_ms=round(lat_us / 1000, 1))
+            if mid == mav2.MAVLINK_MSG_ID_VISION_POSITION_ESTIMATE:
+                self.latency_us.append(lat_us)
         names = list(self.links) if dest == "all" else [dest]
         for i, name in enumerate(names):
             buf = self.core.enc.pack(msg, name)  # each link its own sequence (mavio.Encoder.pack)

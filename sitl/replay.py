@@ -449,7 +449,7 @@ async def run_online(
     progress: bool = True,
     faults: Any = None,
     max_lag_s: float | None = 0.25,
-    max_service_behind_s: float | None = 2.0,
+    max_service_behind_s: float | None = 0.5,
 ) -> ReplayResult:
     """Play ``inp`` to a service at host:port; ``faults`` is a :class:`sitl.faults.FaultPlan` (or None).
 
