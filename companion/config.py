@@ -313,8 +313,9 @@ SCHEMA: tuple[Key, ...] = (
         param="NAV_ACC_RES"),
     Key("safety", "max_outage_s", float, 120.0, "s", "stop vouching when an outage lasts longer than this",
         1, 3600, param="NAV_MAX_OUT_S"),
-    Key("safety", "max_sigma_m", float, 100.0, "m",
-        "stop vouching when the growth bound exceeds this (ArduPilot cannot be told more than 100 m)",
+    Key("safety", "max_sigma_m", float, 30.0, "m",
+        "stop vouching when the growth bound exceeds this (ArduPilot flies on whatever sigma we send, up to "
+        "the 100 m it can be told: measured 36-65 m off the waypoint and 'healthy' after a 60 s loss at 100 m)",
         1, 10000, param="NAV_MAX_SIGMA"),
     Key("safety", "stop_action", str, "silence", "",
         "how to stop vouching: silence (send no estimate: measured to make EKF3 fail safe) or inflate (keep "

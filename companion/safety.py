@@ -52,7 +52,7 @@ class SafetyConfig:
     enabled: bool = True
     acc_residual_mps2: float = 0.04
     max_outage_s: float = 120.0
-    max_sigma_m: float = 100.0
+    max_sigma_m: float = 30.0  # config.py says why
     stop_action: str = "silence"  # "silence" (no estimates) or "inflate" (largest covariance)
     return_n_sigma: float = 3.0
     monitor: bool = True
