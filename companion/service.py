@@ -1690,8 +1690,12 @@ class Service:
             ) from exc
 
         def on_sample(sample: object) -> None:
+            now_us = time.monotonic_ns() // 1000
+            # latency (and output.max_latency_s) counts from when the driver stamped the sample's arrival
+            stamped_us = getattr(sample, "t_us", None)
+            self._rx_host_us = int(stamped_us) if isinstance(stamped_us, int) and 0 < stamped_us <= now_us else now_us
             try:
-                self.core.on_direct_sample(sample, time.monotonic_ns() // 1000)
+                self.core.on_direct_sample(sample, now_us)
             except Exception as exc:
                 self.core.counters["handler_error"] += 1
                 self.log.exception("direct_sample_error", error=str(exc))
