@@ -1503,8 +1503,8 @@ class Service:
                     self._stale = True
                     self.log.warning("stale_estimates", latency_ms=round(lat_us / 1000, 1),
                                      limit_ms=round(limit_us / 1000, 1))
-                    self.core.text("warning", f"Nav: estimates {lat_us / 1e6:.2f} s late (computer overloaded), "
-                                              "not sent")
+                    late_s = lat_us / 1e6
+                    self.core.text("warning", f"Nav: estimates {late_s:.2f} s late (computer overloaded), not sent")
                 return
             if self._stale:
                 self._stale = False
