@@ -4,7 +4,8 @@
 Each test flies one mission of sitl/scenarios/ardupilot with `sitl ardupilot`'s own code and asserts the
 mission's [ci] limits (its [limits], the issue's "must" figures, where the estimator meets them on every
 flight; looser where it does not yet, and each mission says why): no failsafe, EKF3 with a good position
-throughout, the error bounds; for the forced-wrong estimator, a failsafe before the error passes 20 m.
+throughout, the error bounds; for the forced-wrong estimator and for the 60 s loss (past the vouching limit),
+a failsafe before the error passes 20 m.
 Without the binary they skip; point ARDUPILOT_SITL at a build (the binary or its folder; see
 ../shared/ardupilot-sitl/README.md for how it was built). The speed-up is AP_SITL_SPEEDUP (default 5, what a
 2-core machine holds with the companion beside it)."""
@@ -30,7 +31,8 @@ pytestmark = [
 
 
 @pytest.mark.timeout(600)
-@pytest.mark.parametrize("mission", ["ap-loss30", "ap-jam30", "ap-jam30-verr", "ap-forced-bias30", "ap-glitch15"])
+@pytest.mark.parametrize("mission", ["ap-loss30", "ap-jam30", "ap-jam30-verr", "ap-forced-bias30", "ap-glitch15",
+                                     "ap-loss60"])
 def test_flies_through_gnss_loss_on_ardupilot(mission: str, tmp_path: Path) -> None:
     sc = load_ap_scenario(mission)
     assert BIN is not None
