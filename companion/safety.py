@@ -151,11 +151,11 @@ class SafetyNet:
         t_s = b.elapsed_s(st.t_us)
         if t_s > self.cfg.max_outage_s:
             why = f"outage {t_s:.0f} s longer than {self.cfg.max_outage_s:g} s"
-        elif b.pos_sigma_m(st.t_us) > self.cfg.max_sigma_m:
+        elif (bound_m := b.pos_sigma_m(st.t_us)) > self.cfg.max_sigma_m:
             # the bound itself, not floored by the filter's own sigma: for an autopilot IMU the filter's P is
             # knowingly pessimistic (its gyro bias random walk is raised to follow a drifting bias; 100 m after
             # 30 s on the SITL flights whose error was 1-10 m), and would stop a nominal outage for nothing
-            why = f"error bound {b.pos_sigma_m(st.t_us):.0f} m above {self.cfg.max_sigma_m:g} m"
+            why = f"error bound {bound_m:.0f} m above {self.cfg.max_sigma_m:g} m"
         elif self.monitor is not None:
             v = self.monitor.check(st.t_us, st.pos_ned_m, st.vel_ned_mps)
             self.last_verdict = v
