@@ -1164,6 +1164,7 @@ class Core:
             host_us - self.last_imu_host_us > int(self.cfg["inputs.imu_timeout_s"] * 1e6)
         ):
             self.imu_alive = False
+            self.counters["imu_stream_stopped"] += 1
             self.text("warning", "Nav: IMU stream stopped, estimates stopped")
             self._request_streams(host_us, force=True)
         if not self.imu_alive and not self.input_stalled(host_us):

@@ -55,6 +55,9 @@ COPTER_MODES = {0: "STABILIZE", 2: "ALT_HOLD", 3: "AUTO", 4: "GUIDED", 5: "LOITE
 EKF_POS_HORIZ_ABS = 16
 EKF_CONST_POS_MODE = 128
 RETURN_WINDOW_S = 20.0
+# a companion whose IMU-to-estimate latency p99 (wall clock) passes this did not keep up with the simulator;
+# on an idle 2-core machine at speed-up 5 it is 3-11 ms
+STARVED_P99_MS = 50.0
 
 
 class HarnessError(RuntimeError):
@@ -481,6 +484,27 @@ class FlightScore:
     ekf3: TrackScore | None
     companion: TrackScore | None
     events: list[dict[str, Any]]
+    # the companion's own account of its timing (its service_stop log line); None on a baseline flight
+    companion_timing: dict[str, float] | None = None
+
+    @property
+    def starved(self) -> str:
+        """Why this flight does not show the product (empty: it does). The simulator runs ``speedup`` times
+        faster than real time and does not wait for the companion; on a loaded machine the companion then
+        falls behind the wall clock, withholds its late estimates (output.max_latency_s) or misses IMU, and
+        the autopilot flies without it. That is the machine, not the navigator: at speed-up 1 the same
+        computer would have kept up."""
+        t = self.companion_timing
+        if t is None:
+            return ""
+        why = []
+        if t.get("stale_estimate", 0) > 0:
+            why.append(f"{t['stale_estimate']:.0f} estimates withheld as late")
+        if t.get("imu_stream_stopped", 0) > 0:
+            why.append(f"IMU stream stalled {t['imu_stream_stopped']:.0f} times")
+        if t.get("latency_p99_ms", 0.0) > STARVED_P99_MS:
+            why.append(f"latency p99 {t['latency_p99_ms']:.1f} ms > {STARVED_P99_MS:g} ms")
+        return "; ".join(why)
 
     def to_json(self) -> str:
         return json.dumps(asdict(self), indent=2, default=float)
@@ -598,6 +622,15 @@ def table(s: FlightScore) -> str:
     rows.append(f"vehicle {f(s.end_from_waypoint_m)} m from the waypoint at window end; failsafe: {fs}; "
                 f"largest EKF3 error while it reported a good horizontal position: {f(s.healthy_max_error_m)} m; "
                 f"EKF3 without a good position for {s.ekf3_unhealthy_s:.1f} s of the window")
+    if s.companion_timing is not None:
+        ct = s.companion_timing
+        rows.append(f"companion latency p50 / p99 / max {ct.get('latency_p50_ms', math.nan):.1f} / "
+                    f"{ct.get('latency_p99_ms', math.nan):.1f} / {ct.get('latency_max_ms', math.nan):.1f} ms, "
+                    f"{ct.get('stale_estimate', 0):.0f} estimates withheld as late, "
+                    f"{ct.get('imu_stream_stopped', 0):.0f} IMU stalls")
+        if s.starved:
+            rows.append(f"NOT A VALID FLIGHT: the companion did not keep up with speed-up {s.speedup:g} "
+                        f"({s.starved}); fly it slower")
     if not s.completed:
         rows.append(f"mission NOT completed: {s.abort_reason}")
     return "\n".join(rows)
@@ -694,7 +727,46 @@ def fly(sc: ApScenario, *, binary: Path, baseline: bool = False, speedup: float 
             a = np.array(live.local_ned)
             tracks["ekf3"] = Track(a[:, 0], a[:, 1:4])
         s = score_flight(sc, live, tracks, baseline=baseline, speedup=speedup)
+        if not baseline:
+            s.companion_timing = companion_timing(wd / "companion.log")
         return FlightResult(s, tracks, wd)
+
+
+def companion_timing(log: Path) -> dict[str, float]:
+    """The timing figures of the companion's last ``service_stop`` line (JSON log): latency p50/p99/max in
+    ms and the counters that say it fell behind. Missing figures read as 0; a log without the line (the
+    companion was killed) reads as a stall so the flight is not taken as valid."""
+    line: dict[str, Any] | None = None
+    with contextlib.suppress(OSError):
+        for raw in log.read_text(errors="replace").splitlines():
+            if '"service_stop"' in raw:
+                with contextlib.suppress(ValueError):
+                    line = json.loads(raw)
+    if line is None:
+        return {"imu_stream_stopped": 1.0, "no_service_stop_line": 1.0}
+    out = {k: float(line.get(k, 0)) for k in ("stale_estimate", "imu_stream_stopped", "estimates", "dropped")}
+    for k in ("p50", "p99", "max"):
+        out[f"latency_{k}_ms"] = float(line.get(f"latency_{k}_us", 0)) / 1000.0
+    return out
+
+
+def fly_keeping_up(sc: ApScenario, *, binary: Path, speedups: tuple[float, ...] = (5.0, 2.0, 1.0),
+                   **kw: Any) -> tuple[FlightResult, list[str]]:
+    """Fly at the first speed-up of ``speedups``; while the companion could not keep up with the simulator
+    (``FlightScore.starved``), fly again at the next one. Returns the first flight that shows the product
+    (or the last one tried) and a line per flight set aside."""
+    notes: list[str] = []
+    for i, sp in enumerate(speedups):
+        res = fly(sc, binary=binary, speedup=sp, **kw)
+        why = res.score.starved
+        if not why or i == len(speedups) - 1:
+            return res, notes
+        notes.append(f"speed-up {sp:g}: the companion did not keep up ({why}); flown again at {speedups[i + 1]:g}")
+        print(notes[-1], flush=True)
+        w = kw.get("work")
+        if isinstance(w, Path) and w.exists():  # kept beside the next one, for whoever wants to see why
+            w.rename(w.with_name(f"{w.name}.starved-{sp:g}"))
+    raise AssertionError("unreachable")
 
 
 def _toml_value(v: Any) -> str:
@@ -759,6 +831,10 @@ def run(args: argparse.Namespace) -> int:
         with contextlib.suppress(ImportError):
             print(f"plot: {figure(out / f'{stem}.png', res.score, res.tracks)}")
     print(f"score: {out / f'{stem}.score.json'}")
+    if res.score.starved:
+        print(f"error: not a valid flight, the companion did not keep up with speed-up {args.speedup:g} "
+              f"({res.score.starved}); fly it with a lower --speedup", file=sys.stderr)
+        return 1
     return 0 if res.score.completed else 1
 
 

@@ -2,7 +2,9 @@
 
 from __future__ import annotations
 
+import json
 import math
+from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -10,7 +12,7 @@ import pytest
 
 from estimator.geodesy import Origin, ned_from_geodetic
 from sitl.ap_scenario import ApScenarioError, Limits, list_ap_scenarios, load_ap_scenario, parse_ap_scenario
-from sitl.ardupilot import FlightScore, TrackScore, check_limits, ne_from_latlon
+from sitl.ardupilot import FlightScore, TrackScore, check_limits, companion_timing, ne_from_latlon, table
 
 STEPS: list[dict[str, Any]] = [{"goto_ned_m": [10.0, 0.0, -15.0], "until": "arrived"},
          {"set": {"SIM_GPS1_ENABLE": 0}, "window": "start", "for_s": 30.0},
@@ -73,3 +75,24 @@ def test_limits() -> None:
     assert check_limits(_score(failsafe_t_s=12.0, ekf3_error_at_failsafe_m=8.0), fs) == []
     assert any("good position" in m for m in check_limits(_score(failsafe_t_s=12.0, ekf3_error_at_failsafe_m=8.0,
                                                       healthy_max_error_m=60.0), fs))
+
+
+def test_a_starved_companion_is_not_a_valid_flight(tmp_path: Path) -> None:
+    """The companion's own service_stop line decides whether a flight shows the product: a companion that
+    withheld late estimates, lost its IMU stream or lagged past 50 ms p99 was starved by the machine."""
+    log = tmp_path / "companion.log"
+    ok = {"event": "service_stop", "latency_p50_us": 2100, "latency_p99_us": 9500, "latency_max_us": 30000,
+          "estimates": 3000, "dropped": 0}
+    log.write_text('{"event": "service_start"}\nnot json\n' + json.dumps(ok) + "\n")
+    t = companion_timing(log)
+    assert t["latency_p99_ms"] == pytest.approx(9.5) and t["stale_estimate"] == 0
+    assert _score(companion_timing=t).starved == ""
+    assert "p99 60.0 ms" in _score(companion_timing={**t, "latency_p99_ms": 60.0}).starved
+    late = {**ok, "stale_estimate": 844, "latency_p99_us": 225953}
+    log.write_text(json.dumps(late) + "\n")
+    why = _score(companion_timing=companion_timing(log)).starved
+    assert "844 estimates withheld" in why and "p99 226.0 ms" in why
+    log.write_text('{"event": "service_start"}\n')  # killed before it could say: not taken as valid
+    assert "stalled" in _score(companion_timing=companion_timing(log)).starved
+    assert _score().starved == ""  # a baseline flight has no companion to starve
+    assert "NOT A VALID FLIGHT" in table(_score(companion_timing=companion_timing(log)))
