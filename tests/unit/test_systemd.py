@@ -127,3 +127,75 @@ def test_numpy_scipy_and_filter_run_under_memory_deny_write_execute() -> None:
         pytest.skip("this kernel has no PR_SET_MDWE (Linux < 6.3); cannot emulate MemoryDenyWriteExecute")
     assert res.returncode == 0, res.stdout + res.stderr
     assert res.stdout.strip().startswith("ok")
+
+
+# The companion computers' serial device nodes and the device group their kernel driver registers in
+# /proc/devices (the uart_driver's dev_name, or the usb-serial / cdc-acm tty driver name), which is what
+# systemd's DeviceAllow=char-GROUP matches (globbing allowed): drivers/tty/serial/8250/8250_core.c (ttyS:
+# PCs, UP boards, the Raspberry Pi mini UART), amba-pl011.c (ttyAMA: Raspberry Pi 3/4/5 PL011),
+# serial-tegra.c (ttyTHS: Jetson), tegra-tcu.c (ttyTCU: Jetson Orin), imx.c (ttymxc), msm_serial.c (ttyMSM),
+# qcom_geni_serial.c (ttyHS: Qualcomm high-speed), meson_uart.c (ttyAML: Odroid), usb/serial (ttyUSB),
+# usb/class/cdc-acm.c (ttyACM: the MTi-600's USB, many autopilots' USB).
+COMPANION_UARTS = {"/dev/ttyS0": "ttyS", "/dev/ttyUSB0": "ttyUSB", "/dev/ttyACM0": "ttyACM",
+                   "/dev/ttyAMA0": "ttyAMA", "/dev/ttyAMA10": "ttyAMA", "/dev/ttyTHS1": "ttyTHS",
+                   "/dev/ttyTCU0": "ttyTCU", "/dev/ttymxc1": "ttymxc", "/dev/ttyMSM0": "ttyMSM",
+                   "/dev/ttyHS1": "ttyHS", "/dev/ttyAML0": "ttyAML"}
+# groups on the same machines the service must never reach (memory, consoles' keyboard input, disks' raw I/O)
+NOT_SERIAL = ["mem", "input", "misc", "cpu/msr", "ptm", "pts", "hidraw", "watchdog", "bsg"]
+
+
+def _allowed(group: str) -> bool:
+    import fnmatch
+    pats = [v.split()[0] for v in _unit()["Service.DeviceAllow"]]
+    return any(p.startswith("char-") and fnmatch.fnmatchcase(group, p[len("char-"):]) for p in pats)
+
+
+@pytest.mark.parametrize("node, group", sorted(COMPANION_UARTS.items()))
+def test_the_unit_reaches_the_uarts_companion_computers_use(node: str, group: str) -> None:
+    """A Raspberry Pi's /dev/ttyAMA0 or a Jetson's /dev/ttyTHS1 must not be refused by DevicePolicy=closed."""
+    assert _unit()["Service.DevicePolicy"] == ["closed"]
+    assert _allowed(group), f"{node} (device group {group}) is not in the unit's DeviceAllow"
+
+
+@pytest.mark.parametrize("group", NOT_SERIAL)
+def test_the_unit_reaches_nothing_but_serial_devices(group: str) -> None:
+    assert not _allowed(group), f"DeviceAllow lets the service open {group} devices"
+    for v in _unit()["Service.DeviceAllow"]:
+        spec, mode = v.split()
+        assert mode == "rw" and spec.startswith("char-tty") and "*" not in spec, v
+
+
+def test_a_serial_device_of_this_machine_is_in_an_allowed_group() -> None:
+    """The real check on a real node: this machine's serial ports, looked up by their major number in
+    /proc/devices the way systemd resolves char-GROUP when the unit starts."""
+    import os
+    import stat
+    nodes = [p for p in sorted(Path("/dev").glob("tty[A-Z]*")) if p.exists()]
+    if not nodes or not Path("/proc/devices").exists():
+        pytest.skip("no /dev/tty<X> serial node or no /proc/devices on this machine")
+    groups: dict[int, list[str]] = {}
+    in_char = False
+    for line in Path("/proc/devices").read_text().splitlines():
+        if line.startswith("Character devices"):
+            in_char = True
+            continue
+        if line.startswith("Block devices"):
+            break
+        parts = line.split()
+        if in_char and len(parts) == 2 and parts[0].isdigit():
+            groups.setdefault(int(parts[0]), []).append(parts[1])
+    checked = 0
+    for p in nodes:
+        st = os.stat(p)
+        if not stat.S_ISCHR(st.st_mode):
+            continue
+        names = groups.get(os.major(st.st_rdev), [])
+        want = next((g for n, g in COMPANION_UARTS.items() if p.name.rstrip("0123456789") == Path(n).name.rstrip(
+            "0123456789")), None)
+        if want is None:
+            continue
+        assert want in names, f"{p}: major {os.major(st.st_rdev)} is {names} in /proc/devices, expected {want}"
+        assert _allowed(want)
+        checked += 1
+    if checked == 0:
+        pytest.skip("no serial node of a known class on this machine")
