@@ -173,6 +173,8 @@ class ScriptedAutopilot(asyncio.DatagramProtocol):
             self.received.append(rec)
             if m.get_type() == "VISION_POSITION_ESTIMATE":
                 self.last_estimate = (wall, int(m.usec))
+            elif m.get_type() == "ODOMETRY":  # the PX4 output (or VPE off): same sensor-time stamp
+                self.last_estimate = (wall, int(m.time_usec))
             self.service_seen.set()
             self._answer(m)
             if self.on_rx is not None:

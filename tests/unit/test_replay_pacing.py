@@ -26,7 +26,8 @@ ANSWERS_PER_S = 200.0  # half of what the player sends: 50 Hz IMU x 8 = 400 a se
 class SlowService(asyncio.DatagramProtocol):
     """Answers heartbeats at once and IMU samples, in order, at ANSWERS_PER_S."""
 
-    def __init__(self) -> None:
+    def __init__(self, answer_with: str = "VISION_POSITION_ESTIMATE") -> None:
+        self.answer_with = answer_with
         self.mav = _mav()
         self.rx = _mav()
         self.transport: Any = None
@@ -56,7 +57,11 @@ class SlowService(asyncio.DatagramProtocol):
             if self.backlog and self.peer is not None:
                 t_us = self.backlog.popleft()
                 self.lag_us.append(self.newest_us - t_us)
-                msg = self.mav.vision_position_estimate_encode(t_us, 0.0, 0.0, -10.0, 0.0, 0.0, 0.0)
+                if self.answer_with == "ODOMETRY":  # a PX4 set-up: ODOMETRY only, no VPE
+                    msg = self.mav.odometry_encode(t_us, 1, 8, 0.0, 0.0, -10.0, [1.0, 0.0, 0.0, 0.0], 0.0, 0.0, 0.0,
+                                                   0.0, 0.0, 0.0, [float("nan")] * 21, [float("nan")] * 21, 0, 0, 0)
+                else:
+                    msg = self.mav.vision_position_estimate_encode(t_us, 0.0, 0.0, -10.0, 0.0, 0.0, 0.0)
                 self.transport.sendto(msg.pack(self.mav), self.peer)
 
 
@@ -67,11 +72,12 @@ def flight(tmp_path_factory: pytest.TempPathFactory) -> ReplayInput:
     return from_scenario(str(d / "cruise.toml"), seed=1)
 
 
-def _fly(inp: ReplayInput, behind_s: float | None) -> tuple[SlowService, ReplayResult]:
+def _fly(inp: ReplayInput, behind_s: float | None,
+         answer_with: str = "VISION_POSITION_ESTIMATE") -> tuple[SlowService, ReplayResult]:
     async def main() -> tuple[SlowService, ReplayResult]:
         loop = asyncio.get_running_loop()
         port = free_udp_port()
-        svc = SlowService()
+        svc = SlowService(answer_with)
         tr, _ = await loop.create_datagram_endpoint(lambda: svc, local_addr=("127.0.0.1", port))
         stop = asyncio.Event()
         answering = asyncio.create_task(svc.answer(stop))
@@ -87,8 +93,9 @@ def _fly(inp: ReplayInput, behind_s: float | None) -> tuple[SlowService, ReplayR
     return asyncio.run(main())
 
 
-def test_player_waits_for_a_service_that_falls_behind(flight: ReplayInput) -> None:
-    svc, res = _fly(flight, behind_s=1.0)
+@pytest.mark.parametrize("answer_with", ["VISION_POSITION_ESTIMATE", "ODOMETRY"])
+def test_player_waits_for_a_service_that_falls_behind(flight: ReplayInput, answer_with: str) -> None:
+    svc, res = _fly(flight, behind_s=1.0, answer_with=answer_with)
     sent = [s.t_us for s in flight.imu]
     assert sorted(svc.imu_seen) == sent  # nothing skipped, nothing twice
     assert float(res.score.extra["paused_s"]) > 1.0
