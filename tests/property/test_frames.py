@@ -30,10 +30,16 @@ def test_ned_geodetic_round_trip(lat_deg: float, lon_deg: float, alt: float, d: 
 @settings(max_examples=100, deadline=None)
 @given(lat)
 def test_earth_rate_eq18(lat_deg: float) -> None:
-    """omega_e^n of eq. (18) has the earth-rate magnitude, no east part and points up-north."""
-    w = earth_rate_ned_radps(math.radians(lat_deg))
+    """omega_e^n of eq. (18): the earth-rate magnitude, no east part, north Ω cos(lat) and down -Ω sin(lat):
+    the earth's axis points north and, in the northern hemisphere, up (-D); down in the southern."""
+    phi = math.radians(lat_deg)
+    w = earth_rate_ned_radps(phi)
     assert abs(np.linalg.norm(w) - EARTH_RATE_RADPS) < 1e-15
     assert w[1] == 0.0 and w[0] >= 0.0
+    np.testing.assert_allclose(w, [EARTH_RATE_RADPS * math.cos(phi), 0.0, -EARTH_RATE_RADPS * math.sin(phi)],
+                               rtol=0, atol=1e-18)
+    if abs(lat_deg) > 1e-3:
+        assert math.copysign(1.0, w[2]) == -math.copysign(1.0, lat_deg)  # up in the north, down in the south
 
 
 @settings(max_examples=100, deadline=None)

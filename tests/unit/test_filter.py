@@ -257,22 +257,40 @@ class TestPps:
         np.testing.assert_allclose(fp.P, fn.P, atol=1e-12)  # 4.7 unchanged
         assert np.abs(xp[M.POS] - xn[M.POS]).max() > 1e-4  # step 4.6.3 uses y*
 
-    def test_pps_position_uses_updated_velocity(self) -> None:
-        """The PPS position correction equals K_p applied to [nu_v replaced by dv, nu_p] (step 4.6.3)."""
+    def test_pps_follows_fig9_exactly(self) -> None:
+        """Fig. 9 to the last bit: with K the joint [vel, pos] gain and nu the innovation,
+        4.6.1 v+ = v- + K_v nu; 4.6.2 y* = y with the velocity slot replaced by the updated velocity
+        (nu*_v = v+ - v-); 4.6.3 p+ = p- + K_p nu*; 4.6.4 the other states with K nu.
+
+        K is measured, not copied from the filter: in the UKF with additive noise K = P_xz S^-1 does not
+        depend on the measured value, so the plain update (PPS off) is x- + K (y - y_hat) and K's columns are
+        the differences of plain updates whose fixes differ by a unit in one component."""
+        base_pos, base_vel = np.array([2.0, -1.0, 0.5]), np.array([0.8, 0.4, -0.2])
+
+        def plain(dpos: np.ndarray, dvel: np.ndarray) -> np.ndarray:
+            g = _filter(dataclasses.replace(FilterConfig(), pps=False), steps=100)
+            g.update_gnss(_fix(g.t_us, pos=base_pos + dpos, vel=base_vel + dvel))
+            return g.x
+
+        prior = _filter(dataclasses.replace(FilterConfig(), pps=False), steps=100).x
+        x0 = plain(np.zeros(3), np.zeros(3))
+        e = np.eye(3)
+        K = np.column_stack([plain(np.zeros(3), e[i]) - x0 for i in range(3)]
+                            + [plain(e[i], np.zeros(3)) - x0 for i in range(3)])  # columns: [vel, pos]
+        # the innovation y - y_hat (h is linear here: no lever arm, no latency), ordered [vel, pos]
+        nu = np.concatenate([base_vel - prior[M.VEL], base_pos - prior[M.POS]])
+        lin = np.r_[0:6, 10:len(x0)]  # the quaternion is renormalised after the update: not linear in y
+        np.testing.assert_allclose((prior + K @ nu)[lin], x0[lin], atol=1e-9, rtol=0)  # K reproduces the update
+        dv = K[M.VEL] @ nu  # 4.6.1
+        nu_star = np.concatenate([dv, nu[3:]])  # 4.6.2
+        want_pos = prior[M.POS] + K[M.POS] @ nu_star  # 4.6.3
         f = _filter(steps=100)
-        fix = _fix(f.t_us, pos=(2.0, -1.0, 0.5), vel=(0.8, 0.4, -0.2))
-        # the filter's own gain from a dry run with PPS off gives K; rebuild the expected PPS mean
-        g = _filter(dataclasses.replace(FilterConfig(), pps=False), steps=100)
-        x_prior = g.x
-        g.update_gnss(fix)
-        dv = g.x[M.VEL] - x_prior[M.VEL]
-        plain_dp = g.x[M.POS] - x_prior[M.POS]
-        f.update_gnss(fix)
-        pps_dp = f.x[M.POS] - x_prior[M.POS]
-        nu_v = fix.vel_ned_mps - x_prior[M.VEL]  # type: ignore[operator]
-        # difference = K_pv (dv - nu_v): non-zero and smaller than the plain velocity contribution
-        assert np.linalg.norm(pps_dp - plain_dp) > 1e-4
-        assert np.linalg.norm(dv) < np.linalg.norm(nu_v)
+        f.update_gnss(_fix(f.t_us, pos=base_pos, vel=base_vel))
+        np.testing.assert_allclose(f.x[M.VEL], prior[M.VEL] + dv, atol=1e-12)
+        np.testing.assert_allclose(f.x[M.POS], want_pos, atol=1e-9)
+        # and not the plain update, nor the variant with the raw velocity innovation in the slot
+        assert np.abs(f.x[M.POS] - x0[M.POS]).max() > 1e-4
+        np.testing.assert_allclose(f.x[10:19], x0[10:19], atol=1e-12)  # 4.6.4
 
 
 class TestModes:

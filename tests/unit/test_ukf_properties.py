@@ -7,14 +7,14 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 from hypothesis.extra.numpy import arrays
 
-from estimator.filter import FilterConfig, FilterFault, NavFilter
+from estimator.filter import FilterConfig, NavFilter
 from estimator.types import GnssFix, ImuSample
 from estimator.ukf import SigmaPoints, update_additive
 
 small = st.floats(-1.0, 1.0, allow_nan=False)
 
 
-@settings(max_examples=60, deadline=None)
+@settings(max_examples=300, deadline=None)
 @given(arrays(np.float64, (4, 4), elements=small), arrays(np.float64, (2,), elements=st.floats(-50, 50)))
 def test_update_keeps_covariance_psd(a: np.ndarray, z: np.ndarray) -> None:
     """For any PD prior and a nonlinear (range/bearing) measurement the posterior P is symmetric PSD."""
@@ -25,10 +25,9 @@ def test_update_keeps_covariance_psd(a: np.ndarray, z: np.ndarray) -> None:
     def hx(X: np.ndarray) -> np.ndarray:
         return np.stack([np.hypot(X[:, 0], X[:, 1]), np.arctan2(X[:, 1], X[:, 0])], axis=1)
 
-    try:
-        res = update_additive(x, P, hx, z, np.diag([0.5, 0.01]), sp)
-    except FilterFault:
-        return  # a named condition, not a NaN (allowed for pathological spreads)
+    # no escape on FilterFault: a PD prior of this spread (sigma up to about 2 m at 11 m range) and a PD R give a
+    # PD S, so a fault here would be a bug, and the test must see it
+    res = update_additive(x, P, hx, z, np.diag([0.5, 0.01]), sp)
     assert np.array_equal(res.P, res.P.T)
     assert np.linalg.eigvalsh(res.P).min() > -1e-9
     assert np.isfinite(res.x).all() and res.nis >= 0.0
