@@ -791,6 +791,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                                                             "companion log) under --out")
     parser.add_argument("--no-plot", action="store_true", help="no PNG")
     parser.add_argument("--instance", type=int, help="SITL instance number (default: a free one)")
+    parser.add_argument("--repeat", type=int, default=1, metavar="N",
+                        help="fly the mission N times (each its own eeprom and scratch folder) and print the "
+                             "spread of the figures over the runs (issue 13 measures 3)")
 
 
 def run(args: argparse.Namespace) -> int:
@@ -804,38 +807,84 @@ def run(args: argparse.Namespace) -> int:
     except ValueError as exc:
         print(exc, file=sys.stderr)
         return 2
+    if args.repeat < 1:
+        print("--repeat must be at least 1", file=sys.stderr)
+        return 2
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
-    stem = f"{sc.name}{'-baseline' if args.baseline else ''}"
-    work = out / f"{stem}.work" if args.keep else None
-    if work is not None and work.exists():
-        shutil.rmtree(work)
-    print(f"flying {sc.name} ({'EKF3 alone' if args.baseline else 'with the companion'}) on {binary}, "
-          f"speed-up {args.speedup:g}", flush=True)
-    try:
-        res = fly(sc, binary=binary, baseline=args.baseline, speedup=args.speedup, sets=args.set, work=work,
-                  instance=args.instance)
-    except HarnessError as exc:
-        print(f"error: {exc}", file=sys.stderr)
-        return 1
-    text = table(res.score)
-    missed = check_limits(res.score, sc.limits)
-    text += "\n" + ("mission limits: all met" if not missed else "mission limits missed: " + "; ".join(missed))
-    if sc.ci_limits != sc.limits:
-        ci = check_limits(res.score, sc.ci_limits)
-        text += "\n" + ("CI limits: all met" if not ci else "CI limits missed: " + "; ".join(ci))
-    print(text)
-    (out / f"{stem}.score.json").write_text(res.score.to_json())
-    (out / f"{stem}.table.md").write_text(text + "\n")
-    if not args.no_plot:
-        with contextlib.suppress(ImportError):
-            print(f"plot: {figure(out / f'{stem}.png', res.score, res.tracks)}")
-    print(f"score: {out / f'{stem}.score.json'}")
-    if res.score.starved:
-        print(f"error: not a valid flight, the companion did not keep up with speed-up {args.speedup:g} "
-              f"({res.score.starved}); fly it with a lower --speedup", file=sys.stderr)
-        return 1
-    return 0 if res.score.completed else 1
+    base = f"{sc.name}{'-baseline' if args.baseline else ''}"
+    scores: list[FlightScore] = []
+    rc = 0
+    for k in range(args.repeat):
+        stem = base if args.repeat == 1 else f"{base}-run{k + 1}"
+        work = out / f"{stem}.work" if args.keep else None
+        if work is not None and work.exists():
+            shutil.rmtree(work)
+        print(f"flying {sc.name} ({'EKF3 alone' if args.baseline else 'with the companion'}) on {binary}, "
+              f"speed-up {args.speedup:g}" + (f", run {k + 1} of {args.repeat}" if args.repeat > 1 else ""),
+              flush=True)
+        try:
+            res = fly(sc, binary=binary, baseline=args.baseline, speedup=args.speedup, sets=args.set, work=work,
+                      instance=args.instance)
+        except HarnessError as exc:
+            print(f"error: {exc}", file=sys.stderr)
+            return 1
+        text = table(res.score)
+        missed = check_limits(res.score, sc.limits)
+        text += "\n" + ("mission limits: all met" if not missed else "mission limits missed: " + "; ".join(missed))
+        if sc.ci_limits != sc.limits:
+            ci = check_limits(res.score, sc.ci_limits)
+            text += "\n" + ("CI limits: all met" if not ci else "CI limits missed: " + "; ".join(ci))
+        print(text)
+        (out / f"{stem}.score.json").write_text(res.score.to_json())
+        (out / f"{stem}.table.md").write_text(text + "\n")
+        if not args.no_plot:
+            with contextlib.suppress(ImportError):
+                print(f"plot: {figure(out / f'{stem}.png', res.score, res.tracks)}")
+        print(f"score: {out / f'{stem}.score.json'}")
+        if res.score.starved:
+            print(f"error: not a valid flight, the companion did not keep up with speed-up {args.speedup:g} "
+                  f"({res.score.starved}); fly it with a lower --speedup", file=sys.stderr)
+            rc = 1
+        elif not res.score.completed:
+            rc = 1
+        scores.append(res.score)
+    if args.repeat > 1:
+        text = spread_table(scores, sc.limits)
+        print(text)
+        (out / f"{base}-runs.table.md").write_text(text + "\n")
+    return rc
+
+
+def spread_table(scores: list[FlightScore], lim: Limits) -> str:
+    """One row per flight and the spread (min / mean / max) of the figures the issue's limits are about."""
+    def f(x: float | None) -> str:
+        return "-" if x is None or not math.isfinite(x) else f"{x:.2f}"
+
+    rows = [f"{scores[0].scenario}: {len(scores)} flights, speed-up {scores[0].speedup:g} "
+            f"({'EKF3 alone' if scores[0].baseline else 'EKF3 + companion'}; the vehicle flies on "
+            f"{'EKF3' if scores[0].baseline else 'the companion'}'s track, scored below)",
+            "| run | RMS (m) | max (m) | end off the waypoint (m) | jump at return (m) | failsafe | "
+            "p99 latency (ms) | mission limits |",
+            "|---|---:|---:|---:|---:|---|---:|---|"]
+    cols: list[list[float]] = [[], [], [], []]
+    for i, s in enumerate(scores):
+        tr = s.companion if s.companion is not None else s.ekf3
+        vals = [tr.rms_m, tr.max_m, s.end_from_waypoint_m, tr.return_jump_m] if tr else [math.nan] * 4
+        for c, v in zip(cols, vals, strict=True):
+            c.append(v)
+        fs = "none" if s.failsafe_t_s is None else f"{s.failsafe_t_s - s.window_s[0]:+.1f} s"
+        lat = "-" if s.companion_timing is None else f(s.companion_timing.get("latency_p99_ms", math.nan))
+        missed = check_limits(s, lim)
+        verdict = "NOT VALID (starved)" if s.starved else ("met" if not missed else "missed: " + "; ".join(missed))
+        rows.append(f"| {i + 1} | {' | '.join(f(v) for v in vals)} | {fs} | {lat} | {verdict} |")
+    for name, fn in (("min", np.nanmin), ("mean", np.nanmean), ("max", np.nanmax)):
+        with np.errstate(all="ignore"):
+            stats = [float(fn(c)) if np.isfinite(c).any() else math.nan for c in (np.array(c) for c in cols)]
+        rows.append(f"| {name} | {' | '.join(f(v) for v in stats)} | | | |")
+    n_met = sum(1 for s in scores if not s.starved and not check_limits(s, lim))
+    rows.append(f"mission limits met on {n_met} of {len(scores)} flights")
+    return "\n".join(rows)
 
 
 # ==================================================================== open-loop re-runs of a flown record

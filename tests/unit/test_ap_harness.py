@@ -12,7 +12,15 @@ import pytest
 
 from estimator.geodesy import Origin, ned_from_geodetic
 from sitl.ap_scenario import ApScenarioError, Limits, list_ap_scenarios, load_ap_scenario, parse_ap_scenario
-from sitl.ardupilot import FlightScore, TrackScore, check_limits, companion_timing, ne_from_latlon, table
+from sitl.ardupilot import (
+    FlightScore,
+    TrackScore,
+    check_limits,
+    companion_timing,
+    ne_from_latlon,
+    spread_table,
+    table,
+)
 
 STEPS: list[dict[str, Any]] = [{"goto_ned_m": [10.0, 0.0, -15.0], "until": "arrived"},
          {"set": {"SIM_GPS1_ENABLE": 0}, "window": "start", "for_s": 30.0},
@@ -96,3 +104,17 @@ def test_a_starved_companion_is_not_a_valid_flight(tmp_path: Path) -> None:
     assert "stalled" in _score(companion_timing=companion_timing(log)).starved
     assert _score().starved == ""  # a baseline flight has no companion to starve
     assert "NOT A VALID FLIGHT" in table(_score(companion_timing=companion_timing(log)))
+
+
+def test_spread_over_repeated_flights() -> None:
+    """`sitl ardupilot --repeat N`: a row per flight, min/mean/max of the limited figures, how many met."""
+    lim = Limits(rms_m=2.0, end_from_waypoint_m=3.0)
+    good = _score(companion=TrackScore(rms_m=1.5, max_m=2.0, end_m=1.0, return_jump_m=0.5, return_max_m=1.0))
+    bad = _score(companion=TrackScore(rms_m=4.5, max_m=9.0, end_m=7.0, return_jump_m=3.5, return_max_m=8.0))
+    txt = spread_table([good, bad], lim)
+    assert "| 1 | 1.50 |" in txt and "| 2 | 4.50 |" in txt
+    assert "| min | 1.50 | 2.00 |" in txt and "| mean | 3.00 | 5.50 |" in txt and "| max | 4.50 | 9.00 |" in txt
+    assert "missed: RMS over the window 4.50 m > 2 m" in txt
+    assert "mission limits met on 1 of 2 flights" in txt
+    starved = _score(companion_timing={"stale_estimate": 3.0, "latency_p99_ms": 80.0})
+    assert "NOT VALID (starved)" in spread_table([starved], lim) and "met on 0 of 1" in spread_table([starved], lim)
