@@ -166,8 +166,12 @@ def filter_config_from(cfg: Config, base: FilterConfig | None = None) -> FilterC
 class Core:
     """Sans-I/O service core (see the module docstring)."""
 
-    def __init__(self, cfg: Config, log: Any, emit: Emit, notifier: Any = None, reset_counter_start: int = 0) -> None:
+    def __init__(self, cfg: Config, log: Any, emit: Emit, notifier: Any = None, reset_counter_start: int = 0,
+                 filter_base: FilterConfig | None = None) -> None:
+        """``filter_base``: a FilterConfig to start from instead of the preset's (the benchmarks' Table I
+        variants through the service path); the config's non-zero filter keys still apply on top."""
         self.cfg = cfg
+        self._filter_base = filter_base
         self.log = log
         self._emit = emit
         self.notifier = notifier
@@ -207,7 +211,7 @@ class Core:
         self.convention: str = "wgs84"
         self._origin_req_host_us: int | None = None
         # estimator
-        self.fcfg = filter_config_from(cfg)
+        self.fcfg = filter_config_from(cfg, filter_base)
         self.filter: NavFilter | None = None
         # IMU front end: input faster than filter.rate_hz becomes one coning/sculling-corrected increment per
         # filter step; slower input goes through sample by sample (the filter's time is always its step start)
@@ -305,7 +309,7 @@ class Core:
     def _filter_config_for(self, cfg: Config) -> FilterConfig:
         """The filter configuration ``cfg`` gives, from the preset again (a key set back to 0 = preset
         returns to the preset's value), with the origin this core has learned."""
-        return filter_config_from(cfg).replace(origin_lat_rad=self.fcfg.origin_lat_rad)
+        return filter_config_from(cfg, self._filter_base).replace(origin_lat_rad=self.fcfg.origin_lat_rad)
 
     def _new_accumulator(self) -> DeltaAccumulator:
         return DeltaAccumulator(max(1, round(1e6 / float(self.cfg["filter.rate_hz"]))))
@@ -663,6 +667,8 @@ class Core:
             self._transition(tr)
         if failures:
             self._forget_consistency()
+            if not zero:
+                self._fuse_through_outage(fix)
             return
         self._track_consistency(fix)
         self.last_good_fix = fix
@@ -671,6 +677,7 @@ class Core:
             self._try_initialize()
             return
         if not d.fuse:
+            self._fuse_through_outage(fix)
             return
         held_s = 0.0 if self._consistent_since_us is None else (fix.t_us - self._consistent_since_us) * 1e-6
         if self.health is Health.RECOVERING and held_s < RETURN_CONSISTENT_S:
@@ -766,6 +773,25 @@ class Core:
         """The fix's horizontal 1-sigma: the receiver's own figure, floored as R is (filter.min_pos_sigma_m)."""
         s = fix.h_acc_m if math.isfinite(fix.h_acc_m) and fix.h_acc_m > 0 else self.fcfg.gnss_pos_h_sigma_m
         return max(float(s), float(self.cfg["filter.min_pos_sigma_m"]))
+
+    def _fuse_through_outage(self, fix: GnssFix) -> None:
+        """The paper's way through an outage (Fig. 12), for a filter configured with ``outage_fuse`` (the
+        paper and benchmark presets): what the receiver still reports is fused, with the covariance set
+        eq. (25) selects from its DOP (or the detector's forced outage), and PPS (Fig. 9) acts on it, as the
+        paper's filter did; no gate (the paper has none). The product default (``outage_fuse`` off) fuses
+        nothing in an outage: a frozen or jammed position pulls the solution even with a 50 m sigma
+        (docs/estimator.md "What happens in the outage set"). A fix of zeros is never fused; one without
+        a position or below a 2-D fix is refused by the filter itself ("no-fix")."""
+        f = self.filter
+        if f is None or not f.initialized or not f.config.outage_fuse or fix.pos_ned_m is None:
+            return
+        try:
+            reports = f.update_gnss(self._fix_for_filter(fix, f))
+        except FilterFault as exc:
+            self._filter_fault(exc)
+            return
+        if any(r.fused for r in reports):
+            self.counters["gnss_fused_in_outage"] += 1
 
     def _fix_for_filter(self, fix: GnssFix, f: NavFilter) -> GnssFix:
         """Antenna -> IMU reference point (lever arm), velocity as configured (see module docstring)."""

@@ -60,6 +60,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--no-figures", action="store_true", help="skip the figures")
     parser.add_argument("--jobs", type=int, default=1, choices=(1, 2),
                         help="worker processes (at most 2: the machine is shared)")
+    parser.add_argument("--path", choices=("filter", "service"), default="filter",
+                        help="filter: each variant is the bare NavFilter fed every stream as reported (fast); "
+                             "service: each variant runs inside the service's own core, offline (the MAVLink "
+                             "streams, the outage detector, the gate, the lever arm, the paper's fusion through "
+                             "the outage), scored on the estimates it sends; about a minute per flight and variant, "
+                             "no figures")
 
 
 # ---- running the filter ------------------------------------------------------------------------------
@@ -257,6 +263,42 @@ def run_job(job: tuple[str, int, list[str], bool]) -> dict[str, Any]:
     return out
 
 
+def run_job_service(job: tuple[str, int, list[str], bool]) -> dict[str, Any]:
+    """One scenario and seed through the service path: each variant's FilterConfig is the base of the
+    service's core (``Core(filter_base=...)``; the service's own keys still apply: its lever arm, its DOP
+    threshold, its origin), ``default`` is the service exactly as shipped; scored on the estimates the
+    service sends (30 Hz) against the truth, over the same outage windows."""
+    name, seed, variants, _ = job
+    from sitl.offline import offline_config, run_offline
+    from sitl.replay_source import from_scenario
+    from sitl.scenario import load_scenario
+    from sitl.sim import simulate
+
+    t0 = time.perf_counter()
+    sc = load_scenario(name)
+    flight = simulate(sc, seed)
+    inp = from_scenario(name, seed=seed)
+    metrics: dict[str, list[dict[str, float]]] = {}
+    faults: dict[str, int] = {}
+    for v in variants:
+        base = None if v == "default" else variant_config(v, flight)
+        res = run_offline(inp, cfg=offline_config(inp.service_settings()), filter_base=base)
+        metrics[v] = [{"rms": o.h_rms_m, "max": o.h_max_m, "final": o.h_end_m} for o in res.score.outages]
+        faults[v] = int(res.score.extra.get("core_counters", {}).get("filter_fault", 0))
+    truth = flight.truth
+    hold, dr = [], []
+    for a, b in flight.outages:
+        sel = (truth.t_us >= a) & (truth.t_us < b)
+        held = reference_hold(flight, a)
+        hold.append(horizontal_errors(np.tile(held, (int(sel.sum()), 1)), truth.pos_ned_m[sel]))
+        _, p_dr, _ = reference_dr(flight, a, b)
+        dr.append(horizontal_errors(p_dr, truth.pos_ned_m[sel]))
+    metrics["last-fix hold"] = hold
+    metrics["free DR"] = dr
+    return {"scenario": sc.name, "seed": seed, "metrics": metrics, "faults": faults,
+            "seconds": time.perf_counter() - t0, "outages_s": [(o.start_s, o.end_s) for o in sc.outages]}
+
+
 def _plot_data(flight: Any) -> dict[str, Any]:
     from estimator.geodesy import fix_from_geodetic
 
@@ -312,10 +354,11 @@ def improvement(rows: dict[str, dict[str, tuple[float, float]]], variant: str) -
 
 
 def markdown(agg: dict[str, dict[str, dict[str, tuple[float, float]]]], n_seeds: int,
-             outages: dict[str, list[tuple[float, float]]]) -> str:
+             outages: dict[str, list[tuple[float, float]]], path: str = "filter") -> str:
     lines: list[str] = []
     scs = list(agg)
-    lines.append(f"### Table I (simulated): Δp improvement % over the benchmark [12], horizontal RMS over the "
+    how = "through the service path" if path == "service" else "bare filter"
+    lines.append(f"### Table I (simulated, {how}): Δp improvement % over the benchmark [12], horizontal RMS over the "
                  f"outage, mean of {n_seeds} seeds")
     lines.append("")
     present = [v for v in [*TABLE_VARIANTS, "default"] if any(v in agg[s] for s in scs)]
@@ -484,25 +527,30 @@ def run(args: argparse.Namespace) -> int:
         print("error: --seeds must be >= 1", file=sys.stderr)
         return 2
     seeds = list(range(args.first_seed, args.first_seed + args.seeds))
-    jobs = [(n, s, variants, (s == seeds[0]) and not args.no_figures) for n in names for s in seeds]
+    service = args.path == "service"
+    jobs = [(n, s, variants, (s == seeds[0]) and not args.no_figures and not service) for n in names for s in seeds]
+    worker = run_job_service if service else run_job
     t0 = time.perf_counter()
     results: list[dict[str, Any]] = []
+    if service:
+        print("(through the service path: each variant inside the service's core, scored on what it sends)",
+              file=sys.stderr)
     if args.jobs > 1 and len(jobs) > 1:
         import multiprocessing as mp
 
         with mp.get_context("spawn").Pool(args.jobs) as pool:
-            for r in pool.imap_unordered(run_job, jobs):
+            for r in pool.imap_unordered(worker, jobs):
                 results.append(r)
                 print(f"  {r['scenario']} seed {r['seed']}: {r['seconds']:.1f} s", file=sys.stderr)
     else:
         for j in jobs:
-            r = run_job(j)
+            r = worker(j)
             results.append(r)
             print(f"  {r['scenario']} seed {r['seed']}: {r['seconds']:.1f} s", file=sys.stderr)
     results.sort(key=lambda r: (names.index(r["scenario"]) if r["scenario"] in names else 0, r["seed"]))
     agg = aggregate(results)
     outages = {r["scenario"]: r["outages_s"] for r in results}
-    print(markdown(agg, len(seeds), outages))
+    print(markdown(agg, len(seeds), outages, args.path))
     print("### Acceptance (issue 3), default configuration")
     print("")
     for line in acceptance(agg, outages):
@@ -512,7 +560,7 @@ def run(args: argparse.Namespace) -> int:
     if faults:
         print("")
         print("FilterFault counts: " + "; ".join(f"{s} seed {sd}: {v}" for (s, sd), v in faults.items()))
-    if not args.no_figures:
+    if not args.no_figures and not service:
         written = figures(results, args.out)
         print("")
         print("Figures: " + ", ".join(str(p) for p in written))
@@ -520,4 +568,4 @@ def run(args: argparse.Namespace) -> int:
     return 0
 
 
-__all__ = ["aggregate", "markdown", "reference_dr", "reference_hold", "run_filter", "variant_config"]
+__all__ = ["aggregate", "markdown", "reference_dr", "reference_hold", "run_filter", "run_job_service", "variant_config"]

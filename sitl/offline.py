@@ -52,8 +52,11 @@ def offline_config(overrides: dict[str, Any] | None = None, sets: Iterable[str] 
     return build_config(overrides={k: v for k, v in values.items() if k not in given}, sets=sets)
 
 
-def run_offline(inp: ReplayInput, *, cfg: Config | None = None, log: Any = None, faults: Any = None) -> ReplayResult:
-    """``faults``: a :class:`sitl.faults.FaultPlan` without link faults (those need the UDP link)."""
+def run_offline(inp: ReplayInput, *, cfg: Config | None = None, log: Any = None, faults: Any = None,
+                filter_base: Any = None) -> ReplayResult:
+    """``faults``: a :class:`sitl.faults.FaultPlan` without link faults (those need the UDP link);
+    ``filter_base``: a FilterConfig the core starts from instead of the preset's (``Core``'s argument).
+    The core's counters end up in ``score.extra["core_counters"]``."""
     if faults and faults.needs_transport:
         raise ValueError("link faults need the UDP link (run online)")
     cfg = cfg or offline_config(inp.service_settings())
@@ -66,7 +69,7 @@ def run_offline(inp: ReplayInput, *, cfg: Config | None = None, log: Any = None,
         if dest in ("all", "autopilot"):
             to_autopilot.queue.append(core.enc.pack(msg))
 
-    core = Core(cfg, log or _QuietLog(), emit)
+    core = Core(cfg, log or _QuietLog(), emit, filter_base=filter_base)
     service_parser = _mav()
     service_parser.srcSystem = 0
 
@@ -100,4 +103,6 @@ def run_offline(inp: ReplayInput, *, cfg: Config | None = None, log: Any = None,
             deliver()
     core.tick(clock_us[0] + TICK_US)
     deliver()
-    return finish(proto, player, faults, mode="offline")
+    res = finish(proto, player, faults, mode="offline")
+    res.score.extra["core_counters"] = dict(core.counters)
+    return res
