@@ -52,6 +52,7 @@ from __future__ import annotations
 import asyncio
 import dataclasses
 import gc
+import itertools
 import math
 import signal
 import time
@@ -163,6 +164,10 @@ def filter_config_from(cfg: Config, base: FilterConfig | None = None) -> FilterC
     return fc.replace(**changes)
 
 
+NIS_LOG_LEN = 200_000  # NIS values kept per channel (about 2.7 h of 10 Hz GNSS and 20 Hz attitude)
+NIS_DIAG_WINDOW = 100  # the medians of the diagnostics and the stats line: the last 100 per channel (~10 s)
+
+
 class Core:
     """Sans-I/O service core (see the module docstring)."""
 
@@ -221,6 +226,10 @@ class Core:
         self.reset_counter = int(reset_counter_start) % 256
         self.last_state: NavState | None = None
         self.last_nis: float = math.nan
+        # consistency (issue 14): every NIS computed in the filter's normal set, per channel, (sensor µs, NIS);
+        # chi-square with the channel's dim degrees of freedom when the noise fits the sensors
+        self.nis_log: dict[str, deque[tuple[int, float]]] = {
+            ch: deque(maxlen=NIS_LOG_LEN) for ch in ("gnss_vel", "gnss_pos", "attitude")}
         self._gate_cache: dict[int, float] = {}
         for dof in (1, 2, 3):  # scipy's import and first call take a while: not on the estimation path
             self.gate(dof)
@@ -606,6 +615,7 @@ class Core:
         except FilterFault as exc:
             self._filter_fault(exc)
             return
+        self._log_nis(rep)
         if not rep.fused and rep.reason == "gate":
             self.counters["attitude_gated"] += 1
 
@@ -811,6 +821,25 @@ class Core:
         # a NaN vertical velocity stays NaN: the filter fuses it as unknown (no information)
         return dataclasses.replace(fix, pos_ned_m=pos, vel_ned_mps=vel)
 
+    def _log_nis(self, r: FusionReport) -> None:
+        if r.dim > 0 and r.mode is Mode.NORMAL and math.isfinite(r.nis) and r.source in self.nis_log:
+            self.nis_log[r.source].append((r.t_us, r.nis))
+
+    def nis_medians(self, until_us: int | None = None, last: int | None = None) -> dict[str, float]:
+        """Median NIS per channel over the log (those before ``until_us``, or the ``last`` N), NaN if none.
+        Consistent: about the chi-square median of the channel's degrees of freedom (3 dof: 2.37; the
+        velocity with the vertical slot unknown, as from GPS_RAW_INT, ~2 dof: 1.39; attitude 3)."""
+        out: dict[str, float] = {}
+        for ch, log in self.nis_log.items():
+            if until_us is None and last is not None:  # the 1 Hz diagnostics: the newest only, cheap
+                vals = [v for _, v in itertools.islice(reversed(log), last)]
+            else:
+                vals = [v for t, v in log if until_us is None or t < until_us]
+                if last is not None:
+                    vals = vals[-last:]
+            out[ch] = float(np.median(vals)) if vals else math.nan
+        return out
+
     def _gate_outcome(self, reports: list[FusionReport]) -> tuple[bool, str]:
         if all(r.dim == 0 for r in reports):  # nothing was compared (stale, absent): no evidence either way
             return False, "no innovation (" + ", ".join(sorted({r.reason for r in reports})) + ")"
@@ -821,6 +850,7 @@ class Core:
                 continue
             if r.source == "gnss_pos":
                 self.last_nis = r.nis
+            self._log_nis(r)
             if r.mode is Mode.OUTAGE:  # gated against the inflated outage set: no evidence of consistency
                 ok = False
                 worst = f"{r.source} computed in the filter's outage set"
@@ -1218,15 +1248,19 @@ class Core:
                     est = {"acc_bias_mps2": [round(float(v), 4) for v in ab],
                            "gyro_bias_dps": [round(math.degrees(float(v)), 4) for v in st.gyro_bias_body_radps],
                            "att_offset_deg": [round(math.degrees(float(v)), 3) for v in st.att_offset_body_rad]}
+                nis = {f"nis_median_{ch}": round(v, 2) for ch, v in self.nis_medians(last=NIS_DIAG_WINDOW).items()
+                       if math.isfinite(v)}
                 self.log.info("stats", estimates=self.estimates_sent, health=self.health.value,
-                              reset_counter=self.reset_counter, **est, **dict(self.counters))
+                              reset_counter=self.reset_counter, **est, **nis, **dict(self.counters))
             self._next_stats_us = host_us + 10_000_000
 
     def _diagnostics(self) -> None:
         st = self.last_state
         t_ms = (st.t_us if st is not None else (self.last_imu_us or 0)) // 1000
         sigma = math.sqrt(max(0.0, float(np.trace(st.pos_cov_ned_m2)))) if st is not None else math.nan
+        med = self.nis_medians(last=NIS_DIAG_WINDOW)
         for name, value in (("MODE", MODE_VALUE[self.health]), ("POS_SIGMA", sigma), ("NIS", self.last_nis),
+                            ("NIS_VEL", med["gnss_vel"]), ("NIS_POS", med["gnss_pos"]),
                             ("RESETS", float(self.reset_counter))):
             self.emit("all", self.enc.named_value_float(t_ms, name, value))
 

@@ -105,4 +105,5 @@ def run_offline(inp: ReplayInput, *, cfg: Config | None = None, log: Any = None,
     deliver()
     res = finish(proto, player, faults, mode="offline")
     res.score.extra["core_counters"] = dict(core.counters)
+    res.score.extra["nis_median"] = core.nis_medians()
     return res

@@ -191,6 +191,7 @@ def table(s: Score) -> str:
         f"| output rate (sensor time) | {s.output_rate_hz:.1f} Hz |",
         f"| largest output gap | {s.max_gap_s:.3f} s |",
         f"| normal-period error H / V rms | {s.normal_h_rms_m:.2f} / {s.normal_v_rms_m:.2f} m |",
+        _nis_row(s),
         _latency_row(s),
         f"| reset_counter changes | {s.reset_counter_changes} |",
         f"| non-finite estimates | {s.nonfinite} |",
@@ -200,6 +201,19 @@ def table(s: Score) -> str:
     for text in s.statustext[:20]:
         lines.append(f"|  | {text} |")
     return "\n".join(lines)
+
+
+def _nis_row(s: Score) -> str:
+    name = "| NIS median GNSS velocity / position / attitude (filter's normal set; consistent ~1.4 / 2.4 / 2.4) |"
+    nis = s.extra.get("nis_median")
+    if not isinstance(nis, dict):
+        return f"{name} offline only (the service's NIS_VEL / NIS_POS diagnostics carry it live) |"
+
+    def f(ch: str) -> str:
+        v = nis.get(ch, math.nan)
+        return "-" if not (isinstance(v, float) and math.isfinite(v)) else f"{v:.2f}"
+
+    return f"{name} {f('gnss_vel')} / {f('gnss_pos')} / {f('attitude')} |"
 
 
 def _latency_row(s: Score) -> str:

@@ -183,7 +183,7 @@ class TestOutage:
         """NAMED_VALUE_FLOAT MODE / POS_SIGMA / NIS at about 1 Hz; MODE shows the outage (1)."""
         nvf = run.peer.of_type("NAMED_VALUE_FLOAT")
         names = {m.name for m in nvf}
-        assert {"MODE", "POS_SIGMA", "NIS"} <= names
+        assert {"MODE", "POS_SIGMA", "NIS", "NIS_VEL", "NIS_POS"} <= names
         modes = [m.value for m in nvf if m.name == "MODE"]
         assert 1.0 in modes and modes[-1] == 0.0
 

@@ -1,8 +1,13 @@
-"""The paper's method through the service (issue 14 point 3): with ``filter.preset = "paper"`` the service
+"""The estimator as the service drives it (issue 14), offline on the service's own core.
+
+The paper's method through the service (point 3): with ``filter.preset = "paper"`` the service
 keeps feeding what the receiver reports through a GNSS outage, eq. (25) picks the outage covariance set from
 the DOP, and PPS acts on those updates (Fig. 12 of the paper); the product default fuses nothing in an
 outage. Offline (the service's own core on the virtual clock), on a short hover with the paper's kind of
-jamming: the receiver repeats its last position with the fix flag kept, while its DOP rises to 6."""
+jamming: the receiver repeats its last position with the fix flag kept, while its DOP rises to 6.
+
+Consistency as a product figure (point 2): the NIS medians per channel the service reports (replay score,
+NAMED_VALUE_FLOAT NIS_VEL / NIS_POS, the stats line) follow the noise the filter assumes."""
 
 from __future__ import annotations
 
@@ -56,8 +61,8 @@ def flight(tmp_path_factory: pytest.TempPathFactory) -> ReplayInput:
     return from_scenario(str(d / "hover.toml"), seed=1)
 
 
-def _run(inp: ReplayInput, preset: str, base: FilterConfig | None = None) -> ReplayResult:
-    cfg = offline_config(inp.service_settings(), sets=[f"filter.preset={preset}"])
+def _run(inp: ReplayInput, preset: str, base: FilterConfig | None = None, sets: tuple[str, ...] = ()) -> ReplayResult:
+    cfg = offline_config(inp.service_settings(), sets=[f"filter.preset={preset}", *sets])
     return run_offline(inp, cfg=cfg, filter_base=base)
 
 
@@ -88,3 +93,15 @@ def test_pps_acts_on_the_outage_updates(runs: dict[str, ReplayResult]) -> None:
     assert d > 1e-3
     for r in (runs["paper"], runs["paper, no PPS"]):
         assert r.score.outages[0].h_max_m < 5.0
+
+
+def test_nis_medians_follow_the_assumed_noise(flight: ReplayInput, runs: dict[str, ReplayResult]) -> None:
+    """The simulated RT2 is an RTK receiver (centimetres) while the product floors its GNSS sigmas at 0.2 m and
+    0.1 m/s: the filter is under-confident there, and the NIS medians say so (far below the chi-square median);
+    with the floors at 1 cm the same flight's medians rise by an order of magnitude, towards consistency."""
+    nis = runs["default"].score.extra["nis_median"]
+    assert 0.0 < nis["gnss_pos"] < 0.1 and 0.0 < nis["gnss_vel"] < 0.5
+    tight = _run(flight, "default", sets=("filter.min_pos_sigma_m=0.01", "filter.min_vel_sigma_mps=0.01"))
+    nis_t = tight.score.extra["nis_median"]
+    assert nis_t["gnss_pos"] > 10 * nis["gnss_pos"] and nis_t["gnss_vel"] > 5 * nis["gnss_vel"]
+    assert 0.3 < nis_t["gnss_pos"] < 3.0  # about the 3-dof median (2.37) within the sim's own mismatch
