@@ -83,6 +83,7 @@ from companion.mavio import (
 )
 from companion.outage import Health, OutageConfig, OutageDetector, Transition, is_zero_fix, quality_failures
 from companion.params import ParamServer, ParamValue
+from companion.recorder import SERIAL_DEVICE
 from companion.safety import SafetyConfig, SafetyNet
 from companion.timebase import TimeMapper, UnixMapper
 from estimator.filter import FilterConfig, FilterFault, NavFilter
@@ -164,6 +165,7 @@ def filter_config_from(cfg: Config, base: FilterConfig | None = None) -> FilterC
     return fc.replace(**changes)
 
 
+DIRECT = "direct"  # the queue's name for a direct serial sensor's sample (drivers/sources.py)
 NIS_LOG_LEN = 200_000  # NIS values kept per channel (about 2.7 h of 10 Hz GNSS and 20 Hz attitude)
 NIS_DIAG_WINDOW = 100  # the medians of the diagnostics and the stats line: the last 100 per channel (~10 s)
 
@@ -1526,7 +1528,7 @@ class Service:
                     continue  # refused by signing: not recorded, not routed, not acted on
                 self.rx_messages += 1
                 if rec is not None:
-                    rec.write(m.get_msgbuf())
+                    rec.write(m.get_msgbuf(), host_us=host_us)
                 self._route(name, m, host_us)
                 self.queue.put((name, m, host_us))
 
@@ -1698,6 +1700,17 @@ class Service:
         while True:
             batch = await self.queue.get_batch()
             for name, m, host_us in batch:
+                if name == DIRECT:  # a direct serial sensor's sample: the same queue, order and stall check
+                    # latency (and output.max_latency_s) counts from when the driver stamped its arrival
+                    stamped = getattr(m, "t_us", None)
+                    self._rx_host_us = int(stamped) if isinstance(stamped, int) and 0 < stamped <= host_us \
+                        else host_us  # fmt: skip
+                    try:
+                        core.on_direct_sample(m, host_us)
+                    except Exception as exc:
+                        core.counters["handler_error"] += 1
+                        self.log.exception("direct_sample_error", error=str(exc))
+                    continue
                 self._rx_host_us = host_us
                 try:
                     core.on_message(m, host_us, name)
@@ -1751,24 +1764,36 @@ class Service:
             ) from exc
 
         def on_sample(sample: object) -> None:
-            now_us = time.monotonic_ns() // 1000
-            # latency (and output.max_latency_s) counts from when the driver stamped the sample's arrival
-            stamped_us = getattr(sample, "t_us", None)
-            self._rx_host_us = int(stamped_us) if isinstance(stamped_us, int) and 0 < stamped_us <= now_us else now_us
-            try:
-                self.core.on_direct_sample(sample, now_us)
-            except Exception as exc:
-                self.core.counters["handler_error"] += 1
-                self.log.exception("direct_sample_error", error=str(exc))
+            # queued like a MAVLink message: one order of processing, the recorder and the stall check see it;
+            # host time is the arrival of the bytes that made it (what a replay of the record reproduces)
+            arrival = getattr(sample, "arrival_us", -1)
+            self.queue.put((DIRECT, sample, arrival if isinstance(arrival, int) and arrival > 0
+                            else time.monotonic_ns() // 1000))
 
         for spec in dict.fromkeys(specs):
             # the MTi is set up for the configured IMU/attitude rates; inputs.gps_rate_hz is the MAVLink
             # GPS_RAW_INT request, so a NovAtel keeps its own 20 Hz default (override in the spec: ,pos_period_s=)
-            self.sources.append(mod.open_source(
+            src = mod.open_source(
                 spec, on_sample=on_sample, log=self.log,
                 imu_rate_hz=float(self.cfg["inputs.imu_rate_hz"]),
                 attitude_rate_hz=float(self.cfg["inputs.attitude_rate_hz"]),
-            ))
+            )
+            src.on_raw = self._raw_tap(SERIAL_DEVICE[src.kind], int(src.baud))
+            self.sources.append(src)
+
+    def _raw_tap(self, device: int, baud: int) -> Callable[[bytes, int], None]:
+        """What a direct sensor sent, into the flight record as SERIAL_CONTROL (companion/recorder.py)."""
+        def tap(chunk: bytes, arrival_us: int) -> None:
+            rec = self.recorder
+            if rec is None:
+                return
+            enc = self.core.enc
+            for i in range(0, max(len(chunk), 1), 70):  # b"": the port (re)opened, one empty message
+                part = chunk[i:i + 70]
+                msg = enc.mav.serial_control_encode(device, mav2.SERIAL_CONTROL_FLAG_REPLY, 0, baud, len(part),
+                                                    list(part.ljust(70, b"\0")))
+                rec.write(enc.pack(msg, "record"), host_us=arrival_us)
+        return tap
 
     async def run(self) -> int:
         """Run until SIGINT/SIGTERM or :meth:`stop`; returns the exit code (0)."""

@@ -895,10 +895,8 @@ def rerun_record(work: Path, sets: list[str]) -> Track:
     Open loop: the autopilot does not react to the new estimates, so this ranks estimator settings on
     the data of a real closed-loop flight; only a new flight shows what the loop does with them.
     """
-    from pymavlink import mavutil
-
-    from companion.service import Core
-    from sitl.offline import _QuietLog, offline_config
+    from sitl.offline import offline_config
+    from sitl.offline import rerun_record as rerun
 
     recs = sorted((work / "records").glob("companion-*.tlog"))
     if not recs:
@@ -911,18 +909,6 @@ def rerun_record(work: Path, sets: list[str]) -> Track:
             sig = math.sqrt(max(0.0, (c[0] + c[6] + c[11]) / 3.0)) if math.isfinite(c[0]) else math.nan
             out.append((msg.usec * 1e-6, msg.x, msg.y, msg.z, sig))
 
-    core = Core(offline_config(sets=sets), _QuietLog(), emit)
-    for rec in recs:
-        mlog = mavutil.mavlink_connection(str(rec), dialect="ardupilotmega")
-        while True:
-            m = mlog.recv_msg()
-            if m is None:
-                break
-            if m.get_type() == "BAD_DATA" or (m.get_srcSystem(), m.get_srcComponent()) == (core.enc.sysid,
-                                                                                            core.enc.compid):
-                continue  # what the companion itself sent
-            host_us = int(getattr(m, "_timestamp", 0.0) * 1e6)
-            core.on_message(m, host_us, "autopilot")
-            core.tick(host_us)
+    rerun(recs, offline_config(sets=sets), emit)
     a = np.array(out) if out else np.zeros((0, 5))
     return Track(a[:, 0], a[:, 1:4], a[:, 4])

@@ -10,8 +10,11 @@ online == offline).
 
 from __future__ import annotations
 
+import json
+import math
 from collections import deque
-from collections.abc import Iterable
+from collections.abc import Callable, Iterable, Sequence
+from pathlib import Path
 from typing import Any
 
 from companion.config import Config, build_config
@@ -40,6 +43,9 @@ class _QuietLog:
 
     def __getattr__(self, _name: str) -> Any:
         return lambda *a, **k: None
+
+    def bind(self, **_kw: Any) -> _QuietLog:
+        return self
 
 
 def offline_config(overrides: dict[str, Any] | None = None, sets: Iterable[str] = ()) -> Config:
@@ -107,3 +113,78 @@ def run_offline(inp: ReplayInput, *, cfg: Config | None = None, log: Any = None,
     res.score.extra["core_counters"] = dict(core.counters)
     res.score.extra["nis_median"] = core.nis_medians()
     return res
+
+
+def rerun_record(records: Sequence[Path], cfg: Config, emit: Callable[[str, Any], None], *, log: Any = None,
+                 filter_base: Any = None) -> Core:
+    """Feed a flight record (the service's ``companion-*.tlog`` files, in order) into a new service core,
+    as the running service was fed: every MAVLink message it received, at its receive time, and the bytes
+    of its direct serial sensors (recorded as SERIAL_CONTROL, companion/recorder.py) through the same
+    drivers' parsers, so the same samples reach the core in the same order. ``emit`` gets what the core
+    would have sent. Returns the core (its counters, NIS log, ...).
+
+    Host times: a record with its ``.clock.json`` gives the core exactly the live host times (a direct-sensor
+    flight then reproduces its estimates); an older record without it gives the UNIX stamps, which a
+    MAVLink-only flight does not mind. The live core's TIMESYNC requests are not in the record, only the
+    autopilot's answers: each answer is taken as answering a request of this core (its ts1 is the live
+    core's host time, the same clock here). The ticker runs every 50 ms of host time, as in the service.
+    """
+    from pymavlink import mavutil
+
+    from companion.drivers.sources import MtiSource, NmeaSource, NovatelSource, SensorSource
+    from companion.recorder import SERIAL_DEVICE, clock_sidecar
+
+    quiet = log or _QuietLog()
+    core = Core(cfg, quiet, emit, filter_base=filter_base)
+    classes: dict[int, type[SensorSource]] = {SERIAL_DEVICE["mti"]: MtiSource, SERIAL_DEVICE["novatel"]: NovatelSource,
+                                              SERIAL_DEVICE["nmea"]: NmeaSource}
+    sources: dict[int, SensorSource] = {}
+    own = (core.enc.sysid, core.enc.compid)
+    next_tick: int | None = None
+
+    def on_sample(sample: object) -> None:
+        arrival = getattr(sample, "arrival_us", -1)
+        core.on_direct_sample(sample, arrival if isinstance(arrival, int) and arrival > 0 else None)
+
+    for rec in records:
+        offset_us = 0
+        side = clock_sidecar(Path(rec))
+        if side.exists():
+            try:
+                offset_us = int(json.loads(side.read_text())["unix_minus_host_us"])
+            except (OSError, ValueError, KeyError, TypeError):
+                offset_us = 0
+        mlog = mavutil.mavlink_connection(str(rec), dialect="ardupilotmega")
+        while True:
+            m = mlog.recv_msg()
+            if m is None:
+                break
+            kind = m.get_type()
+            if kind == "BAD_DATA":
+                continue
+            stamp = getattr(m, "_timestamp", 0.0)
+            host_us = int(round(stamp * 1e6)) - offset_us if math.isfinite(stamp) else 0
+            while next_tick is not None and next_tick <= host_us:
+                core.tick(next_tick)
+                next_tick += TICK_US
+            if next_tick is None:
+                next_tick = host_us
+            mine = (m.get_srcSystem(), m.get_srcComponent()) == own
+            if mine and kind == "SERIAL_CONTROL" and int(m.device) in classes:
+                src = sources.get(int(m.device))
+                if src is None:
+                    src = classes[int(m.device)]("record", int(m.baudrate) or 115200, on_sample=on_sample,
+                                                 log=quiet, options={})
+                    sources[int(m.device)] = src
+                n = int(m.count)
+                if n == 0:
+                    src.opened(host_us)
+                else:
+                    src.feed(bytes(m.data[:n]), host_us)
+                continue
+            if mine:
+                continue  # what the companion itself sent
+            if kind == "TIMESYNC" and int(m.tc1) != 0:
+                core._timesync_sent.append(int(m.ts1))
+            core.on_message(m, host_us, "autopilot")
+    return core

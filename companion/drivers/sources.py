@@ -37,6 +37,7 @@ from __future__ import annotations
 import asyncio
 import math
 import struct
+import time
 from collections.abc import Callable
 from typing import Any, ClassVar
 
@@ -153,6 +154,8 @@ class SensorSource:
         self._link: SerialLink | None = None
         self._bytes = 0
         self._frames = 0
+        # the flight recorder's tap: every chunk as it arrived (bytes, host µs), b"" when the port (re)opens
+        self.on_raw: Callable[[bytes, int], None] | None = None
 
     def _typed(self, options: dict[str, Any]) -> dict[str, Any]:
         out: dict[str, Any] = {}
@@ -195,11 +198,32 @@ class SensorSource:
     async def run(self) -> None:
         """Open, configure, stream samples; reopen with backoff when the device goes. Until cancelled."""
         await run_with_reopen(
-            self.device, self.baud, on_data=self._on_data, session=self._session, log=self.log,
+            self.device, self.baud, on_data=self.feed, session=self._session, log=self.log,
             counters=self.link_counters, backoff_min_s=float(self.opt("backoff_min_s", 0.1)),
             backoff_max_s=float(self.opt("backoff_max_s", 2.0)), silence_s=float(self.opt("silence_s", 5.0)),
-            on_open=self._on_open,
+            on_open=self.opened,
         )  # fmt: skip
+
+    def feed(self, chunk: bytes, arrival_us: int) -> None:
+        """Bytes from the port, as they arrived (host µs): to the recorder's tap, then the parser. A replay
+        of a record calls this with the recorded chunks and gets the same samples."""
+        self._tap(chunk, arrival_us)
+        self._on_data(chunk, arrival_us)
+
+    def opened(self, arrival_us: int | None = None) -> None:
+        """The port was (re)opened: the parser's and the clock mapping's state start again (recorded too)."""
+        self._tap(b"", time.monotonic_ns() // 1000 if arrival_us is None else arrival_us)
+        self._on_open()
+
+    def _tap(self, chunk: bytes, arrival_us: int) -> None:
+        if self.on_raw is None:
+            return
+        try:
+            self.on_raw(chunk, arrival_us)
+        except Exception as exc:  # the recorder's trouble must not kill the port
+            self.source_counters["callback_errors"] += 1
+            if self.source_counters["callback_errors"] <= 5:
+                self.log.warning("on_raw_failed", error=repr(exc))
 
     def _on_open(self) -> None:
         self.configured = False

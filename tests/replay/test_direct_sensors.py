@@ -18,7 +18,9 @@ import os
 import subprocess
 import time
 from pathlib import Path
+from typing import Any
 
+import numpy as np
 import pytest
 
 from companion.clitools import entry_point
@@ -154,6 +156,7 @@ def flown(tmp_path_factory: pytest.TempPathFactory, scenario_input: ReplayInput)
     res = finish(proto, Player(proto), mode="direct")  # no IMU over MAVLink: no latency figures
     res.service_exit = code
     stats["log"] = (d / "service.log").read_text(errors="replace")
+    stats["record_dir"] = str(d)
     s = res.score
     print(f"direct sensors: {s.n_estimates} estimates at {s.output_rate_hz:.1f} Hz, normal h/v RMS "
           f"{s.normal_h_rms_m:.2f}/{s.normal_v_rms_m:.2f} m, outage " +
@@ -206,6 +209,31 @@ class TestDirectSensors:
         assert o_direct.h_end_m < max(2.0 * o_mav.h_end_m, o_mav.h_end_m + 2.0)
         assert res.score.normal_h_rms_m < max(2.0 * flown_mavlink.score.normal_h_rms_m, 0.5)
         assert o_mav.max_gap_s < 0.3 and o_direct.max_gap_s < 0.3
+
+    def test_the_record_replays_to_the_same_estimates(self, flown: tuple[ReplayResult, dict[str, object]]) -> None:
+        """One input path (issue 15): the MTi's and the NovAtel's bytes are in the flight record (SERIAL_CONTROL,
+        with their arrival times on the service's clock), and the record fed back through the same drivers
+        and a new core gives the estimates the autopilot received in flight."""
+        from sitl.offline import offline_config, rerun_record
+
+        res, stats = flown
+        recs = sorted(Path(str(stats["record_dir"])).glob("companion-*.tlog"))
+        assert recs and all(r.with_suffix(".clock.json").exists() for r in recs)
+        sent: list[tuple[int, float, float, float]] = []
+
+        def emit(dest: str, msg: Any) -> None:
+            if msg.get_type() == "VISION_POSITION_ESTIMATE":
+                sent.append((int(msg.usec), msg.x, msg.y, msg.z))
+
+        core = rerun_record(recs, offline_config(sets=["inputs.imu=mti:/dev/null", "inputs.gps=novatel:/dev/null"]),
+                            emit)
+        assert core.counters.get("direct_sample_before_time_sync", 0) < 50
+        flown_est = {int(t): p for t, p in zip(res.estimates.t_us, res.estimates.pos_ned_m, strict=True)}
+        again = {t: (x, y, z) for t, x, y, z in sent}
+        common = sorted(set(flown_est) & set(again))
+        assert len(common) > 0.95 * len(flown_est), (len(common), len(flown_est), len(again))
+        worst = max(float(np.abs(np.array(again[t]) - flown_est[t]).max()) for t in common)
+        assert worst < 1e-4, worst  # float32 on the wire both times: the same numbers
 
     def test_service_exits_cleanly(self, flown: tuple[ReplayResult, dict[str, object]]) -> None:
         """SIGTERM stops the service with exit code 0."""
