@@ -23,6 +23,10 @@ one closes it (``window = "end"``)::
     for_s = 30.0
 
 Unknown keys are errors (a typo must not silently change the mission).
+
+The PX4 harness (``sitl px4``, missions in ``sitl/scenarios/px4``) reads the same format
+(``load_px4_scenario``) with one more step key, ``inject = "gps off"`` / ``"gps ok"`` (MAV_CMD_INJECT_FAILURE:
+unit and type by name, all instances), and PX4 parameter names (``SIM_GPS_USED``, ``EKF2_*``).
 """
 
 from __future__ import annotations
@@ -33,6 +37,12 @@ from pathlib import Path
 from typing import Any
 
 AP_SCENARIO_DIR = Path(__file__).resolve().parent / "scenarios" / "ardupilot"
+PX4_SCENARIO_DIR = Path(__file__).resolve().parent / "scenarios" / "px4"
+# MAV_CMD_INJECT_FAILURE by name: FAILURE_UNIT and FAILURE_TYPE (MAVLink common.xml)
+FAILURE_UNITS = {"gyro": 0, "accel": 1, "mag": 2, "baro": 3, "gps": 4, "optical_flow": 5, "vio": 6,
+                 "distance_sensor": 7, "airspeed": 8}
+FAILURE_TYPES = {"ok": 0, "off": 1, "stuck": 2, "garbage": 3, "wrong": 4, "slow": 5, "delayed": 6,
+                 "intermittent": 7}
 
 
 class ApScenarioError(ValueError):
@@ -48,6 +58,7 @@ class Step:
     hold_s: float = 0.0
     window: str = ""  # "", "start" or "end"
     note: str = ""
+    inject: tuple[int, int] | None = None  # PX4 only: (FAILURE_UNIT, FAILURE_TYPE) of MAV_CMD_INJECT_FAILURE
 
 
 @dataclass(frozen=True)
@@ -78,22 +89,34 @@ class ApScenario:
     source: str
 
 
-def list_ap_scenarios() -> list[str]:
-    return sorted(p.stem for p in AP_SCENARIO_DIR.glob("*.toml"))
+_AUTOPILOTS = {"ardupilot": ("ArduPilot", AP_SCENARIO_DIR), "px4": ("PX4", PX4_SCENARIO_DIR)}
 
 
-def load_ap_scenario(name_or_path: str | Path) -> ApScenario:
+def list_ap_scenarios(autopilot: str = "ardupilot") -> list[str]:
+    return sorted(p.stem for p in _AUTOPILOTS[autopilot][1].glob("*.toml"))
+
+
+def list_px4_scenarios() -> list[str]:
+    return list_ap_scenarios("px4")
+
+
+def load_ap_scenario(name_or_path: str | Path, autopilot: str = "ardupilot") -> ApScenario:
+    label, folder = _AUTOPILOTS[autopilot]
     p = Path(name_or_path)
     if not p.suffix:
-        p = AP_SCENARIO_DIR / f"{name_or_path}.toml"
+        p = folder / f"{name_or_path}.toml"
     if not p.exists():
-        raise ApScenarioError(f"ArduPilot mission {str(name_or_path)!r} not found "
-                              f"(known: {', '.join(list_ap_scenarios())})")
+        raise ApScenarioError(f"{label} mission {str(name_or_path)!r} not found "
+                              f"(known: {', '.join(list_ap_scenarios(autopilot))})")
     try:
         data = tomllib.loads(p.read_text())
     except tomllib.TOMLDecodeError as exc:
         raise ApScenarioError(f"{p}: {exc}") from exc
-    return parse_ap_scenario(data, str(p))
+    return parse_ap_scenario(data, str(p), autopilot)
+
+
+def load_px4_scenario(name_or_path: str | Path) -> ApScenario:
+    return load_ap_scenario(name_or_path, "px4")
 
 
 def _keys(d: dict[str, Any], allowed: set[str], where: str) -> None:
@@ -108,13 +131,14 @@ def _num(v: Any, where: str) -> float:
     return float(v)
 
 
-def _params(d: Any, where: str) -> dict[str, float]:
+def _params(d: Any, where: str, label: str = "ArduPilot") -> dict[str, float]:
     if not isinstance(d, dict):
         raise ApScenarioError(f"{where}: expected a table of NAME = value")
     out = {}
     for k, v in d.items():
         if not k.isupper() or len(k) > 16:
-            raise ApScenarioError(f"{where}: {k!r} is not an ArduPilot parameter name")
+            article = "an" if label[0] in "AEIOU" else "a"
+            raise ApScenarioError(f"{where}: {k!r} is not {article} {label} parameter name")
         out[k] = _num(v, f"{where}.{k}")
     return out
 
@@ -131,7 +155,19 @@ def _limits(lim: Any, where: str) -> Limits:
                   **{k: _num(v, f"{where}.{k}") for k, v in lim.items() if k not in flags})
 
 
-def parse_ap_scenario(data: dict[str, Any], source: str = "<mission>") -> ApScenario:
+def _inject(v: Any, where: str) -> tuple[int, int]:
+    parts = v.split() if isinstance(v, str) else []
+    if len(parts) != 2 or parts[0] not in FAILURE_UNITS or parts[1] not in FAILURE_TYPES:
+        raise ApScenarioError(f"{where}: expected \"UNIT TYPE\" (units: {', '.join(FAILURE_UNITS)}; types: "
+                              f"{', '.join(FAILURE_TYPES)}), got {v!r}")
+    return FAILURE_UNITS[parts[0]], FAILURE_TYPES[parts[1]]
+
+
+def parse_ap_scenario(data: dict[str, Any], source: str = "<mission>", autopilot: str = "ardupilot") -> ApScenario:
+    label = _AUTOPILOTS[autopilot][0]
+    step_keys = {"set", "goto_ned_m", "for_s", "until", "hold_s", "window", "note"}
+    if autopilot == "px4":
+        step_keys.add("inject")
     _keys(data, {"name", "description", "takeoff_alt_m", "params", "companion", "steps", "limits", "ci",
                  "sim_timeout_s"}, source)
     steps: list[Step] = []
@@ -139,7 +175,7 @@ def parse_ap_scenario(data: dict[str, Any], source: str = "<mission>") -> ApScen
         where = f"{source}: steps[{i}]"
         if not isinstance(raw, dict):
             raise ApScenarioError(f"{where}: expected a table")
-        _keys(raw, {"set", "goto_ned_m", "for_s", "until", "hold_s", "window", "note"}, where)
+        _keys(raw, step_keys, where)
         goto = raw.get("goto_ned_m")
         if goto is not None:
             if not isinstance(goto, list) or len(goto) != 3:
@@ -153,10 +189,11 @@ def parse_ap_scenario(data: dict[str, Any], source: str = "<mission>") -> ApScen
         window = raw.get("window", "")
         if window not in ("", "start", "end"):
             raise ApScenarioError(f"{where}.window: expected \"start\" or \"end\", got {window!r}")
-        steps.append(Step(set_params=_params(raw.get("set", {}), f"{where}.set"), goto_ned_m=goto,
+        inject = _inject(raw["inject"], f"{where}.inject") if "inject" in raw else None
+        steps.append(Step(set_params=_params(raw.get("set", {}), f"{where}.set", label), goto_ned_m=goto,
                           for_s=_num(raw.get("for_s", 0.0), f"{where}.for_s"), until_arrived=bool(until),
                           hold_s=_num(raw.get("hold_s", 0.0), f"{where}.hold_s"), window=window,
-                          note=str(raw.get("note", ""))))
+                          note=str(raw.get("note", "")), inject=inject))
     windows = [s.window for s in steps if s.window]
     if windows != ["start", "end"]:
         raise ApScenarioError(f"{source}: exactly one step with window = \"start\" and a later one with "
@@ -169,6 +206,6 @@ def parse_ap_scenario(data: dict[str, Any], source: str = "<mission>") -> ApScen
     return ApScenario(
         name=str(data.get("name", Path(source).stem)), description=str(data.get("description", "")),
         takeoff_alt_m=_num(data.get("takeoff_alt_m", 15.0), f"{source}: takeoff_alt_m"), steps=tuple(steps),
-        params=_params(data.get("params", {}), f"{source}: params"), companion=dict(comp), limits=limits,
+        params=_params(data.get("params", {}), f"{source}: params", label), companion=dict(comp), limits=limits,
         ci_limits=ci_limits,
         sim_timeout_s=_num(data.get("sim_timeout_s", 400.0), f"{source}: sim_timeout_s"), source=source)

@@ -31,7 +31,7 @@ import subprocess
 import sys
 import tempfile
 import time
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
@@ -486,6 +486,8 @@ class FlightScore:
     events: list[dict[str, Any]]
     # the companion's own account of its timing (its service_stop log line); None on a baseline flight
     companion_timing: dict[str, float] | None = None
+    # the autopilot's estimator the ``ekf3*`` fields describe ("EKF3" on ArduPilot, "EKF2" on PX4)
+    ekf_name: str = "EKF3"
 
     @property
     def starved(self) -> str:
@@ -529,11 +531,27 @@ def _track_score(truth: Track, tr: Track, w0: float, w1: float) -> TrackScore:
 
 def score_flight(sc: ApScenario, live: Live, tracks: dict[str, Track], *, baseline: bool,
                  speedup: float) -> FlightScore:
-    truth = tracks["truth"]
+    ekf = tracks.get("ekf3")
+    ok = None
+    if ekf is not None and live.ekf_flags:
+        # EKF3's "horizontal position good" flag as the ground station saw it, held between reports
+        ft = np.array([f[0] for f in live.ekf_flags])
+        fv = np.array([f[1] for f in live.ekf_flags])
+        k = np.searchsorted(ft, ekf.t_s, side="right") - 1
+        cur = np.where(k >= 0, fv[np.clip(k, 0, None)], 0)
+        ok = ((cur & EKF_POS_HORIZ_ABS) != 0) & ((cur & EKF_CONST_POS_MODE) == 0)
+    return score_tracks(sc, live, tracks["truth"], ekf, tracks.get("companion"), ok, baseline=baseline,
+                        speedup=speedup, ekf_name="EKF3")
+
+
+def score_tracks(sc: ApScenario, live: Live, truth: Track, ekf_track: Track | None, companion: Track | None,
+                 ekf_ok: np.ndarray | None, *, baseline: bool, speedup: float, ekf_name: str) -> FlightScore:
+    """The score of one flight from its tracks (one clock, one frame) and, per sample of ``ekf_track``,
+    whether the autopilot's EKF said its horizontal position was good (``ekf_ok``; None: never said)."""
     w = live.window if len(live.window) == 2 else [live.window[0] if live.window else 0.0, truth.t_s[-1]]
     w0, w1 = w
-    ekf = _track_score(truth, tracks["ekf3"], w0, w1) if "ekf3" in tracks else None
-    comp = _track_score(truth, tracks["companion"], w0, w1) if "companion" in tracks else None
+    ekf = _track_score(truth, ekf_track, w0, w1) if ekf_track is not None else None
+    comp = _track_score(truth, companion, w0, w1) if companion is not None else None
     end_wp = math.nan
     if live.window_goto_ned_m is not None:
         n = float(np.interp(w1, truth.t_s, truth.ned_m[:, 0]))
@@ -544,33 +562,26 @@ def score_flight(sc: ApScenario, live: Live, tracks: dict[str, Track], *, baseli
     err_fs = math.nan
     healthy_max = 0.0
     unhealthy_s = 0.0
-    if "ekf3" in tracks:
-        err = horizontal_error(truth, tracks["ekf3"])
-        t = tracks["ekf3"].t_s
+    if ekf_track is not None:
+        err = horizontal_error(truth, ekf_track)
+        t = ekf_track.t_s
         if fs_t is not None:
             err_fs = float(np.interp(fs_t, t, err))
-        # EKF3's "horizontal position good" flag as the ground station saw it, held between reports
-        flags = live.ekf_flags
-        if flags:
-            ft = np.array([f[0] for f in flags])
-            fv = np.array([f[1] for f in flags])
-            k = np.searchsorted(ft, t, side="right") - 1
-            cur = np.where(k >= 0, fv[np.clip(k, 0, None)], 0)
-            ok = ((cur & EKF_POS_HORIZ_ABS) != 0) & ((cur & EKF_CONST_POS_MODE) == 0)
-            good = ok & (t >= w0)
+        if ekf_ok is not None:
+            good = ekf_ok & (t >= w0)
             if fs_t is not None:
                 good &= t < fs_t
             healthy_max = float(np.max(err[good])) if good.any() else 0.0
             inw = (t >= w0) & (t <= w1)
             if inw.sum() > 1:
                 dt = np.diff(t[inw], append=t[inw][-1])
-                unhealthy_s = float(np.sum(dt[~ok[inw]]))
+                unhealthy_s = float(np.sum(dt[~ekf_ok[inw]]))
     return FlightScore(scenario=sc.name, baseline=baseline, speedup=speedup, completed=live.completed,
                        abort_reason=live.abort_reason, window_s=[round(w0, 2), round(w1, 2)], failsafe_t_s=fs_t,
                        failsafe_text=fs_text, ekf3_error_at_failsafe_m=err_fs, healthy_max_error_m=healthy_max,
                        ekf3_unhealthy_s=unhealthy_s,
                        end_from_waypoint_m=end_wp, ekf3=ekf, companion=comp,
-                       events=[asdict(e) for e in live.events])
+                       events=[asdict(e) for e in live.events], ekf_name=ekf_name)
 
 
 def check_limits(s: FlightScore, lim: Limits) -> list[str]:
@@ -586,12 +597,12 @@ def check_limits(s: FlightScore, lim: Limits) -> list[str]:
         elif lim.failsafe_before_error_m is not None and not s.ekf3_error_at_failsafe_m <= lim.failsafe_before_error_m:
             bad.append(f"failsafe at {s.ekf3_error_at_failsafe_m:.1f} m of error > {lim.failsafe_before_error_m:g} m")
         if not s.healthy_max_error_m < 50.0:
-            bad.append(f"EKF3 reported a good position at {s.healthy_max_error_m:.1f} m of error")
+            bad.append(f"{s.ekf_name} reported a good position at {s.healthy_max_error_m:.1f} m of error")
         return bad
     if s.failsafe_t_s is not None and not (lim.failsafe_after_window_ok and s.failsafe_t_s > s.window_s[1]):
         bad.append(f"failsafe at {s.failsafe_t_s:.1f} s: {s.failsafe_text}")
     if s.ekf3_unhealthy_s > 1.0:
-        bad.append(f"EKF3 without a good horizontal position for {s.ekf3_unhealthy_s:.1f} s of the window")
+        bad.append(f"{s.ekf_name} without a good horizontal position for {s.ekf3_unhealthy_s:.1f} s of the window")
     if tr is None:
         return [*bad, "no track to score"]
     for name, got, limit in (("RMS over the window", tr.rms_m, lim.rms_m), ("max over the window", tr.max_m, lim.max_m),
@@ -607,21 +618,22 @@ def table(s: FlightScore) -> str:
     def f(x: float | None) -> str:
         return "-" if x is None or not math.isfinite(x) else f"{x:.2f}"
 
-    rows = [f"{s.scenario} ({'EKF3 alone' if s.baseline else 'EKF3 + companion'}, speed-up {s.speedup:g}); "
+    rows = [f"{s.scenario} ({s.ekf_name + (' alone' if s.baseline else ' + companion')}, speed-up {s.speedup:g}); "
             f"window {s.window_s[0]:.1f}-{s.window_s[1]:.1f} s",
             "| track | RMS over window (m) | max (m) | at window end (m) | jump at return (m) | "
             "max in 20 s after (m) | sigma sent at end (m) |",
             "|---|---:|---:|---:|---:|---:|---:|"]
-    for name, t in (("EKF3", s.ekf3), ("companion", s.companion)):
+    for name, t in ((s.ekf_name, s.ekf3), ("companion", s.companion)):
         if t is not None:
             rows.append(f"| {name} | {f(t.rms_m)} | {f(t.max_m)} | {f(t.end_m)} | {f(t.return_jump_m)} | "
                         f"{f(t.return_max_m)} | {f(t.sigma_end_m)} |")
+    ekf = s.ekf_name
     fs = "none" if s.failsafe_t_s is None else (f"at {s.failsafe_t_s:.1f} s ({s.failsafe_t_s - s.window_s[0]:+.1f} s "
-                                                f"into the window, EKF3 error {f(s.ekf3_error_at_failsafe_m)} m): "
+                                                f"into the window, {ekf} error {f(s.ekf3_error_at_failsafe_m)} m): "
                                                 f"{s.failsafe_text}")
     rows.append(f"vehicle {f(s.end_from_waypoint_m)} m from the waypoint at window end; failsafe: {fs}; "
-                f"largest EKF3 error while it reported a good horizontal position: {f(s.healthy_max_error_m)} m; "
-                f"EKF3 without a good position for {s.ekf3_unhealthy_s:.1f} s of the window")
+                f"largest {ekf} error while it reported a good horizontal position: {f(s.healthy_max_error_m)} m; "
+                f"{s.ekf_name} without a good position for {s.ekf3_unhealthy_s:.1f} s of the window")
     if s.companion_timing is not None:
         ct = s.companion_timing
         rows.append(f"companion latency p50 / p99 / max {ct.get('latency_p50_ms', math.nan):.1f} / "
@@ -645,8 +657,8 @@ def figure(path: Path, s: FlightScore, tracks: dict[str, Track]) -> Path:
     truth = tracks["truth"]
     fig, (ax0, ax1) = plt.subplots(2, 1, figsize=(10, 10))
     ax0.plot(truth.ned_m[:, 1], truth.ned_m[:, 0], "k-", lw=1.2, label="truth (SIM)")
-    colours = {"ekf3": "tab:orange", "companion": "tab:blue"}
-    for name in ("ekf3", "companion"):
+    colours = {"ekf3": "tab:orange", "ekf2": "tab:orange", "companion": "tab:blue"}
+    for name in ("ekf3", "ekf2", "companion"):
         if name in tracks:
             tr = tracks[name]
             ax0.plot(tr.ned_m[:, 1], tr.ned_m[:, 0], "-", color=colours[name], lw=0.9, label=name)
@@ -667,7 +679,7 @@ def figure(path: Path, s: FlightScore, tracks: dict[str, Track]) -> Path:
     ax1.legend(fontsize=8)
     for ax in (ax0, ax1):
         ax.grid(True, lw=0.3)
-    fig.suptitle(f"{s.scenario}: {'EKF3 alone' if s.baseline else 'EKF3 + companion'}")
+    fig.suptitle(f"{s.scenario}: {s.ekf_name + (' alone' if s.baseline else ' + companion')}")
     fig.tight_layout()
     fig.savefig(path, dpi=100)
     plt.close(fig)
@@ -751,13 +763,14 @@ def companion_timing(log: Path) -> dict[str, float]:
 
 
 def fly_keeping_up(sc: ApScenario, *, binary: Path, speedups: tuple[float, ...] = (5.0, 2.0, 1.0),
-                   **kw: Any) -> tuple[FlightResult, list[str]]:
+                   flier: Callable[..., FlightResult] | None = None, **kw: Any) -> tuple[FlightResult, list[str]]:
     """Fly at the first speed-up of ``speedups``; while the companion could not keep up with the simulator
     (``FlightScore.starved``), fly again at the next one. Returns the first flight that shows the product
-    (or the last one tried) and a line per flight set aside."""
+    (or the last one tried) and a line per flight set aside. ``flier`` flies one mission (default: this
+    module's ``fly``; ``sitl.px4.fly`` for PX4)."""
     notes: list[str] = []
     for i, sp in enumerate(speedups):
-        res = fly(sc, binary=binary, speedup=sp, **kw)
+        res = (flier or fly)(sc, binary=binary, speedup=sp, **kw)
         why = res.score.starved
         if not why or i == len(speedups) - 1:
             return res, notes
