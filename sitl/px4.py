@@ -127,16 +127,21 @@ def _udp_free(port: int) -> bool:
 
 
 def udp_ports(instance: int) -> dict[str, int]:
-    """PX4 SITL's MAVLink UDP ports for instance N (px4-rc.mavlink): the pilot sends to ``gcs``, the
+    """PX4 SITL's MAVLink UDP ports for instance N in 0..9 (px4-rc.mavlink): the pilot sends to ``gcs``, the
     companion listens on ``onboard``."""
+    if not 0 <= instance <= 9:
+        raise HarnessError(f"PX4 SITL instance {instance}: only 0..9 have their own onboard port")
     return {"gcs": 18570 + instance, "onboard_local": 14580 + instance, "onboard": 14540 + instance}
 
 
-def free_px4_instance(start: int = 1) -> int:
-    for n in range(start + os.getpid() % 20, start + os.getpid() % 20 + 60):
+def free_px4_instance() -> int:
+    """A free instance number in 1..9: from 10 on px4-rc.mavlink sends every onboard link to 14549, and 0 is
+    the instance a user starts by hand (its onboard port 14540 is the one the docs name)."""
+    for k in range(9):
+        n = 1 + (os.getpid() + k) % 9
         if all(_udp_free(p) for p in udp_ports(n).values()):
             return n
-    raise HarnessError("no free PX4 SITL instance number (UDP 18570 + N, 14580 + N, 14540 + N all taken)")
+    raise HarnessError("no free PX4 SITL instance number 1..9 (UDP 18570 + N, 14580 + N, 14540 + N all taken)")
 
 
 # ==================================================================== PX4's local frame

@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 
 from sitl.ap_scenario import ApScenarioError, Limits, list_px4_scenarios, load_px4_scenario, parse_ap_scenario
-from sitl.ardupilot import Live, Track, check_limits, table
+from sitl.ardupilot import Live, Track, check_limits, score_tracks, table
 from sitl.px4 import (
     MAV_PARAM_TYPE_INT32,
     MAV_PARAM_TYPE_REAL32,
@@ -22,7 +22,6 @@ from sitl.px4 import (
     param_value,
     pre_window_rms_m,
     px4_mode_name,
-    score_tracks,
     udp_ports,
 )
 
@@ -66,7 +65,7 @@ class TestMissions:
             parse_ap_scenario({"steps": STEPS})
 
     def test_unknown_mission_names_the_known_ones(self) -> None:
-        with pytest.raises(ApScenarioError, match="PX4 mission 'px4-los30' not found.*px4-loss30"):
+        with pytest.raises(ApScenarioError, match=r"PX4 mission 'px4-los30' not found.*px4-loss30"):
             load_px4_scenario("px4-los30")
 
 
@@ -121,6 +120,8 @@ def test_modes_and_ports() -> None:
     assert px4_mode_name((4 << 16) | (6 << 24)) == "AUTO.LAND"
     assert px4_mode_name(3 << 16) == "POSCTL"
     assert udp_ports(3) == {"gcs": 18573, "onboard_local": 14583, "onboard": 14543}
+    with pytest.raises(RuntimeError, match=r"only 0\.\.9"):
+        udp_ports(10)  # px4-rc.mavlink sends every onboard link from instance 10 on to 14549
 
 
 def test_find_tarball(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
@@ -139,7 +140,9 @@ def _flight(err_ekf_m: float, err_comp_m: float, valid_from_s: float = 0.0) -> t
     live = Live(window=[40.0, 70.0], window_goto_ned_m=(70.0, 0.0, -15.0), completed=True)
 
     def off(err: float) -> np.ndarray:
-        return truth + np.column_stack([np.zeros_like(t), np.where(inw, err, 0.1), np.zeros_like(t)])
+        east: np.ndarray = np.where(inw, err, 0.1)
+        out: np.ndarray = truth + np.column_stack([np.zeros_like(t), east, np.zeros_like(t)])
+        return out
 
     return live, {"truth": Track(t, truth), "ekf2": Track(t, off(err_ekf_m)), "companion": Track(t, off(err_comp_m))}
 
