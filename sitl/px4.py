@@ -435,8 +435,12 @@ def read_ulog(path: Path) -> tuple[dict[str, Track], dict[str, Any]]:
         sig = np.sqrt(np.maximum(0.0, 0.5 * (vo["position_variance[0]"] + vo["position_variance[1]"])))
         tracks["companion"] = Track(vo["timestamp_sample"] * 1e-6,
                                     np.column_stack([vo[f"position[{k}]"] for k in range(3)]), sig)
-        lag = (vo["timestamp"].astype(float) - vo["timestamp_sample"].astype(float)) * 1e-3
-        diag["ev_stamp_lag_ms"] = {"p50": float(np.median(lag)), "min": float(np.min(lag)), "max": float(np.max(lag))}
+        # uint64 in the log: a sample time mapped before boot (a wrong TIMESYNC offset) wraps round
+        lag = (vo["timestamp"].astype(np.uint64) - vo["timestamp_sample"].astype(np.uint64)).view(np.int64) * 1e-3
+        wild = np.abs(lag) > 1000.0
+        sane = lag[~wild] if (~wild).any() else np.array([math.nan])
+        diag["ev_stamp_lag_ms"] = {"p50": float(np.median(sane)), "min": float(np.min(sane)),
+                                   "max": float(np.max(sane)), "off_by_over_1s": int(wild.sum()), "n": len(lag)}
         diag["ev_pose_frame"] = int(vo["pose_frame"][-1])
     ef = data.get("estimator_status_flags")
     if ef is not None:
@@ -583,7 +587,9 @@ def diagnostics_text(d: dict[str, Any]) -> str:
     if "ev_stamp_lag_ms" in d:
         lag = d["ev_stamp_lag_ms"]
         rows.append(f"EV sample time PX4 assigned vs arrival: p50 {lag['p50']:.1f} ms (min {lag['min']:.1f}, "
-                    f"max {lag['max']:.1f}); pose frame {d.get('ev_pose_frame')}")
+                    f"max {lag['max']:.1f}); {lag['off_by_over_1s']} of {lag['n']} stamped more than 1 s off "
+                    f"(a TIMESYNC offset applied to a stamp already in PX4's clock); "
+                    f"pose frame {d.get('ev_pose_frame')}")
     return "\n".join(rows)
 
 
