@@ -73,6 +73,8 @@ class Limits:
     failsafe_before_error_m: float | None = None
     # a failsafe after the window (at the GNSS return) is reported, not counted: an open problem ([ci] only)
     failsafe_after_window_ok: bool = False
+    # the autopilot's EKF over the 20 s before the GNSS event (GNSS healthy): fusing our estimate must not spoil it
+    pre_window_rms_m: float | None = None
 
 
 @dataclass(frozen=True)
@@ -148,7 +150,7 @@ def _limits(lim: Any, where: str) -> Limits:
         raise ApScenarioError(f"{where}: expected a table")
     lim = {k: v for k, v in lim.items() if k != "note"}
     _keys(lim, {"failsafe", "rms_m", "end_from_waypoint_m", "return_jump_m", "max_m", "failsafe_before_error_m",
-                "failsafe_after_window_ok"}, where)
+                "failsafe_after_window_ok", "pre_window_rms_m"}, where)
     flags = ("failsafe", "failsafe_after_window_ok")
     return Limits(failsafe=bool(lim.get("failsafe", False)),
                   failsafe_after_window_ok=bool(lim.get("failsafe_after_window_ok", False)),

@@ -55,6 +55,7 @@ COPTER_MODES = {0: "STABILIZE", 2: "ALT_HOLD", 3: "AUTO", 4: "GUIDED", 5: "LOITE
 EKF_POS_HORIZ_ABS = 16
 EKF_CONST_POS_MODE = 128
 RETURN_WINDOW_S = 20.0
+PRE_WINDOW_S = 20.0
 # a companion whose IMU-to-estimate latency p99 (wall clock) passes this did not keep up with the simulator;
 # on an idle 2-core machine at speed-up 5 it is 3-11 ms
 STARVED_P99_MS = 50.0
@@ -488,6 +489,8 @@ class FlightScore:
     companion_timing: dict[str, float] | None = None
     # the autopilot's estimator the ``ekf3*`` fields describe ("EKF3" on ArduPilot, "EKF2" on PX4)
     ekf_name: str = "EKF3"
+    # its horizontal RMS error over the PRE_WINDOW_S before the GNSS event (GNSS healthy)
+    ekf3_pre_window_rms_m: float = math.nan
 
     @property
     def starved(self) -> str:
@@ -562,9 +565,13 @@ def score_tracks(sc: ApScenario, live: Live, truth: Track, ekf_track: Track | No
     err_fs = math.nan
     healthy_max = 0.0
     unhealthy_s = 0.0
+    pre_rms = math.nan
     if ekf_track is not None:
         err = horizontal_error(truth, ekf_track)
         t = ekf_track.t_s
+        pre = (t >= w0 - PRE_WINDOW_S) & (t < w0)
+        if pre.any():
+            pre_rms = float(np.sqrt(np.mean(err[pre] ** 2)))
         if fs_t is not None:
             err_fs = float(np.interp(fs_t, t, err))
         if ekf_ok is not None:
@@ -581,7 +588,7 @@ def score_tracks(sc: ApScenario, live: Live, truth: Track, ekf_track: Track | No
                        failsafe_text=fs_text, ekf3_error_at_failsafe_m=err_fs, healthy_max_error_m=healthy_max,
                        ekf3_unhealthy_s=unhealthy_s,
                        end_from_waypoint_m=end_wp, ekf3=ekf, companion=comp,
-                       events=[asdict(e) for e in live.events], ekf_name=ekf_name)
+                       events=[asdict(e) for e in live.events], ekf_name=ekf_name, ekf3_pre_window_rms_m=pre_rms)
 
 
 def check_limits(s: FlightScore, lim: Limits) -> list[str]:
@@ -601,6 +608,9 @@ def check_limits(s: FlightScore, lim: Limits) -> list[str]:
         return bad
     if s.failsafe_t_s is not None and not (lim.failsafe_after_window_ok and s.failsafe_t_s > s.window_s[1]):
         bad.append(f"failsafe at {s.failsafe_t_s:.1f} s: {s.failsafe_text}")
+    if lim.pre_window_rms_m is not None and not s.ekf3_pre_window_rms_m <= lim.pre_window_rms_m:
+        bad.append(f"{s.ekf_name} {s.ekf3_pre_window_rms_m:.2f} m RMS before the GNSS event "
+                   f"> {lim.pre_window_rms_m:g} m")
     if s.ekf3_unhealthy_s > 1.0:
         bad.append(f"{s.ekf_name} without a good horizontal position for {s.ekf3_unhealthy_s:.1f} s of the window")
     if tr is None:
@@ -633,7 +643,8 @@ def table(s: FlightScore) -> str:
                                                 f"{s.failsafe_text}")
     rows.append(f"vehicle {f(s.end_from_waypoint_m)} m from the waypoint at window end; failsafe: {fs}; "
                 f"largest {ekf} error while it reported a good horizontal position: {f(s.healthy_max_error_m)} m; "
-                f"{s.ekf_name} without a good position for {s.ekf3_unhealthy_s:.1f} s of the window")
+                f"{s.ekf_name} without a good position for {s.ekf3_unhealthy_s:.1f} s of the window; "
+                f"{s.ekf_name} {f(s.ekf3_pre_window_rms_m)} m RMS in the {PRE_WINDOW_S:g} s before it")
     if s.companion_timing is not None:
         ct = s.companion_timing
         rows.append(f"companion latency p50 / p99 / max {ct.get('latency_p50_ms', math.nan):.1f} / "

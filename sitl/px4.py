@@ -294,9 +294,10 @@ class Px4Pilot(Pilot):
         elif kind == "HIL_STATE_QUATERNION" and self.origin is not None:
             self.truth_ned_m = np.array([*ne_from_latlon_px4(self.origin, msg.lat * 1e-7, msg.lon * 1e-7), 0.0])
         elif kind == "GPS_GLOBAL_ORIGIN":
-            if self.origin is None:
-                self.origin_alt_m = msg.altitude * 1e-3
             self.origin = (msg.latitude * 1e-7, msg.longitude * 1e-7)
+        elif kind == "GLOBAL_POSITION_INT" and self.pos_ned_m is not None:
+            # the AMSL altitude of EKF2's local z = 0 (GPS_GLOBAL_ORIGIN's altitude can read 0 early on)
+            self.origin_alt_m = msg.alt * 1e-3 + float(self.pos_ned_m[2])
         elif kind == "ESTIMATOR_STATUS":
             if msg.flags != self.ekf_flags:
                 self.live.ekf_flags.append((self.t_s, int(msg.flags)))
@@ -371,7 +372,8 @@ class Px4Pilot(Pilot):
         for msg_id, hz in ((32, 20), (115, 10), (230, 2), (253, 0)):
             if hz:
                 self.interval(msg_id, hz)
-        self.wait_until(lambda: self.origin is not None or self._ask_origin(), 120, "the EKF origin")
+        self.wait_until(lambda: (self.origin is not None and math.isfinite(self.origin_alt_m)) or self._ask_origin(),
+                        120, "the EKF origin")
         self.live.add(self.t_s, "origin", f"{self.origin} {self.origin_alt_m:.1f} m")
         next_arm = [0.0]
 
@@ -545,7 +547,7 @@ def fly(sc: ApScenario, *, binary: Path, baseline: bool = False, speedup: float 
         w0, w1 = s.window_s
         summary: dict[str, Any] = {k: v for k, v in diag.items() if not isinstance(v, np.ndarray)}
         summary.update(window_diagnostics(diag, w0, w1))
-        summary["ekf2_pre_window_rms_m"] = pre_window_rms_m(tracks, "ekf2", w0)
+        summary["ekf2_pre_window_rms_m"] = s.ekf3_pre_window_rms_m
         summary["companion_pre_window_rms_m"] = pre_window_rms_m(tracks, "companion", w0)
         return Px4FlightResult(s, tracks, wd, summary)
 

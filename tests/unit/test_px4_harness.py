@@ -175,3 +175,14 @@ class TestScore:
         assert any("EKF2 without a good horizontal position for 25" in m for m in missed)
         assert any("RMS over the window 5.00 m > 2 m" in m for m in missed)
         assert "EKF2 alone" in table(s)
+
+
+def test_pre_window_limit() -> None:
+    """[ci] can hold EKF2 to its accuracy before the GNSS event (what fusing our estimate must not spoil)."""
+    live, tr = _flight(0.5, 0.4)
+    sc = load_px4_scenario("px4-loss30")
+    s = score_tracks(sc, live, tr["truth"], tr["ekf2"], tr["companion"], np.ones(len(tr["ekf2"].t_s), bool),
+                     baseline=False, speedup=1.0, ekf_name="EKF2")
+    assert s.ekf3_pre_window_rms_m == pytest.approx(0.1)
+    assert check_limits(s, Limits(pre_window_rms_m=0.2)) == []
+    assert any("0.10 m RMS before the GNSS event > 0.05 m" in m for m in check_limits(s, Limits(pre_window_rms_m=0.05)))
