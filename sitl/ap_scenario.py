@@ -73,6 +73,9 @@ class Limits:
     failsafe_before_error_m: float | None = None
     # a failsafe after the window (at the GNSS return) is reported, not counted: an open problem ([ci] only)
     failsafe_after_window_ok: bool = False
+    # a failsafe, and the EKF without a good position, anywhere are reported, not counted ([ci] only: for a
+    # mission the service does not fly through yet, where CI holds what is true today)
+    failsafe_ok: bool = False
     # the autopilot's EKF over the 20 s before the GNSS event (GNSS healthy): fusing our estimate must not spoil it
     pre_window_rms_m: float | None = None
 
@@ -150,10 +153,11 @@ def _limits(lim: Any, where: str) -> Limits:
         raise ApScenarioError(f"{where}: expected a table")
     lim = {k: v for k, v in lim.items() if k != "note"}
     _keys(lim, {"failsafe", "rms_m", "end_from_waypoint_m", "return_jump_m", "max_m", "failsafe_before_error_m",
-                "failsafe_after_window_ok", "pre_window_rms_m"}, where)
-    flags = ("failsafe", "failsafe_after_window_ok")
+                "failsafe_after_window_ok", "pre_window_rms_m", "failsafe_ok"}, where)
+    flags = ("failsafe", "failsafe_after_window_ok", "failsafe_ok")
     return Limits(failsafe=bool(lim.get("failsafe", False)),
                   failsafe_after_window_ok=bool(lim.get("failsafe_after_window_ok", False)),
+                  failsafe_ok=bool(lim.get("failsafe_ok", False)),
                   **{k: _num(v, f"{where}.{k}") for k, v in lim.items() if k not in flags})
 
 

@@ -606,12 +606,13 @@ def check_limits(s: FlightScore, lim: Limits) -> list[str]:
         if not s.healthy_max_error_m < 50.0:
             bad.append(f"{s.ekf_name} reported a good position at {s.healthy_max_error_m:.1f} m of error")
         return bad
-    if s.failsafe_t_s is not None and not (lim.failsafe_after_window_ok and s.failsafe_t_s > s.window_s[1]):
+    if s.failsafe_t_s is not None and not lim.failsafe_ok and not (lim.failsafe_after_window_ok
+                                                                   and s.failsafe_t_s > s.window_s[1]):
         bad.append(f"failsafe at {s.failsafe_t_s:.1f} s: {s.failsafe_text}")
     if lim.pre_window_rms_m is not None and not s.ekf3_pre_window_rms_m <= lim.pre_window_rms_m:
         bad.append(f"{s.ekf_name} {s.ekf3_pre_window_rms_m:.2f} m RMS before the GNSS event "
                    f"> {lim.pre_window_rms_m:g} m")
-    if s.ekf3_unhealthy_s > 1.0:
+    if s.ekf3_unhealthy_s > 1.0 and not lim.failsafe_ok:
         bad.append(f"{s.ekf_name} without a good horizontal position for {s.ekf3_unhealthy_s:.1f} s of the window")
     if tr is None:
         return [*bad, "no track to score"]

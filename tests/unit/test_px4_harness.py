@@ -186,3 +186,20 @@ def test_pre_window_limit() -> None:
     assert s.ekf3_pre_window_rms_m == pytest.approx(0.1)
     assert check_limits(s, Limits(pre_window_rms_m=0.2)) == []
     assert any("0.10 m RMS before the GNSS event > 0.05 m" in m for m in check_limits(s, Limits(pre_window_rms_m=0.05)))
+
+
+def test_ci_limits_of_px4_loss30_hold_what_is_true_today() -> None:
+    """px4-loss30's [ci]: the mission completes and EKF2 is within 1.5 m before the loss; a failsafe and the
+    window figures are reported, not counted (the [ci] note says why)."""
+    sc = load_px4_scenario("px4-loss30")
+    live, tr = _flight(100.0, 100.0)
+    live.add(60.0, "failsafe", "Failsafe activated", echo=False)
+    s = score_tracks(sc, live, tr["truth"], tr["ekf2"], tr["companion"], np.ones(len(tr["ekf2"].t_s), bool),
+                     baseline=False, speedup=1.0, ekf_name="EKF2")
+    assert check_limits(s, sc.ci_limits) == []
+    assert check_limits(s, sc.limits) != []
+    live.completed, live.abort_reason = False, "timed out"
+    assert check_limits(s, sc.ci_limits) == []  # the score was taken before: re-score
+    s2 = score_tracks(sc, live, tr["truth"], tr["ekf2"], tr["companion"], None, baseline=False, speedup=1.0,
+                      ekf_name="EKF2")
+    assert any("not completed" in m for m in check_limits(s2, sc.ci_limits))
