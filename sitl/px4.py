@@ -261,6 +261,7 @@ class Px4Pilot(Pilot):
         self._wall_deadline = time.monotonic() + timeout_wall_s
         self.texts: list[str] = []
         self.params: dict[str, tuple[float, int]] = {}  # name: (value, MAV_PARAM_TYPE) as PX4 last said
+        self.acks: dict[int, int] = {}  # command: MAV_RESULT of its last COMMAND_ACK
 
     # ---------------------------------------------------------------- I/O
     def _send_periodic(self) -> None:
@@ -298,6 +299,8 @@ class Px4Pilot(Pilot):
         elif kind == "GLOBAL_POSITION_INT" and self.pos_ned_m is not None:
             # the AMSL altitude of EKF2's local z = 0 (GPS_GLOBAL_ORIGIN's altitude can read 0 early on)
             self.origin_alt_m = msg.alt * 1e-3 + float(self.pos_ned_m[2])
+        elif kind == "COMMAND_ACK":
+            self.acks[int(msg.command)] = int(msg.result)
         elif kind == "ESTIMATOR_STATUS":
             if msg.flags != self.ekf_flags:
                 self.live.ekf_flags.append((self.t_s, int(msg.flags)))
@@ -398,10 +401,23 @@ class Px4Pilot(Pilot):
 
     def _step(self, i: int, step: Step, goto: tuple[float, float, float] | None) -> Any:
         if step.inject is not None:
-            unit, kind = step.inject
-            self.command(MAV_CMD_INJECT_FAILURE, unit, kind, 0)
-            self.live.add(self.t_s, "set", f"MAV_CMD_INJECT_FAILURE unit {unit} type {kind}")
+            self.inject(*step.inject)
         return super()._step(i, step, goto)
+
+    def inject(self, unit: int, kind: int, wait_s: float = 3.0) -> None:
+        """MAV_CMD_INJECT_FAILURE, which must be acknowledged as accepted: a firmware that ignores it (this
+        SIH build logs the command and never answers) would otherwise fly a mission without its GNSS event."""
+        self.acks.pop(MAV_CMD_INJECT_FAILURE, None)
+        self.command(MAV_CMD_INJECT_FAILURE, unit, kind, 0)
+        self.live.add(self.t_s, "set", f"MAV_CMD_INJECT_FAILURE unit {unit} type {kind}")
+        end = self.t_s + wait_s
+        while MAV_CMD_INJECT_FAILURE not in self.acks and self.t_s < end:
+            self.pump()
+        result = self.acks.get(MAV_CMD_INJECT_FAILURE)
+        if result != 0:  # MAV_RESULT_ACCEPTED
+            raise HarnessError("PX4 did not accept MAV_CMD_INJECT_FAILURE "
+                               f"({'no COMMAND_ACK' if result is None else f'MAV_RESULT {result}'} in {wait_s:g} s; "
+                               "needs SYS_FAILURE_EN 1 and a simulator that implements the failure)")
 
 
 # ==================================================================== the ULog and the score
