@@ -214,6 +214,20 @@ class Px4Processes(Processes):
         self.companion = comp
         self.ap = None
 
+    def shell(self, command: str) -> str:
+        """A PX4 shell command on the running instance through its client (``bin/px4-<module> --instance N
+        ARGS``); ``{onboard_local}`` / ``{gcs}`` stand for the instance's link ports. Returns the output."""
+        words = command.format(**udp_ports(self.instance)).split()
+        client = self.binary.with_name(f"px4-{words[0]}")
+        if not client.exists():
+            raise HarnessError(f"no PX4 module {words[0]!r} in {self.binary.parent}")
+        out = subprocess.run([str(client), "--instance", str(self.instance), *words[1:]], cwd=self.work / "run",
+                             capture_output=True, timeout=20, stdin=subprocess.DEVNULL)
+        text = (out.stdout + out.stderr).decode(errors="replace").strip()
+        if out.returncode != 0:
+            raise HarnessError(f"PX4 shell {command!r} failed ({out.returncode}): {text}")
+        return text
+
     def start_companion(self, sets: list[str], record_dir: Path) -> None:
         record_dir.mkdir(parents=True, exist_ok=True)
         cmd = [*entry_point("companion"), "run", "--autopilot",
@@ -514,9 +528,11 @@ class Px4FlightResult(FlightResult):
 
 
 def fly(sc: ApScenario, *, binary: Path, baseline: bool = False, speedup: float = 1.0,
-        sets: list[str] | None = None, work: Path | None = None, instance: int | None = None) -> Px4FlightResult:
+        sets: list[str] | None = None, work: Path | None = None, instance: int | None = None,
+        px4_shell: list[str] | None = None) -> Px4FlightResult:
     """Fly one mission; ``binary`` is the firmware tarball (extracted in the scratch folder ``work``, kept,
-    or a temporary one, removed)."""
+    or a temporary one, removed). ``px4_shell``: PX4 shell commands run after the flight boot, before the
+    companion starts (experiments, e.g. ``mavlink stream -u {onboard_local} -s TIMESYNC -r 0``)."""
     with _scratch(work) as wd:
         wd = wd.resolve()
         px4 = extract(binary, wd)
@@ -537,6 +553,10 @@ def fly(sc: ApScenario, *, binary: Path, baseline: bool = False, speedup: float 
                 procs.stop_autopilot()
                 live.add(0.0, "reboot", "parameters set, PX4 restarted")
             procs.start_autopilot()
+            if px4_shell:
+                time.sleep(8.0)  # the instance's shell server is up once its start-up script has run
+                for cmd in px4_shell:
+                    live.add(0.0, "shell", f"{cmd}: {procs.shell(cmd)[-200:]}")
             if not baseline:
                 comp_sets = [f"{k}={_toml_value(v)}" for k, v in sc.companion.items()] + list(sets or [])
                 procs.start_companion(comp_sets, wd / "records")
@@ -581,6 +601,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="extra `companion run --set` override (repeatable)")
     parser.add_argument("--param", metavar="NAME=VALUE", action="append", default=[],
                         help="extra PX4 parameter set before the reboot (repeatable)")
+    parser.add_argument("--px4-shell", metavar="CMD", action="append", default=[],
+                        help="PX4 shell command run on the instance after boot (repeatable; {onboard_local} and "
+                             "{gcs} are its link ports), e.g. 'mavlink stream -u {onboard_local} -s TIMESYNC -r 0'")
     parser.add_argument("--out", default="out/px4", help="folder for the score JSON, the table and the plot "
                                                          "(default out/px4)")
     parser.add_argument("--keep", action="store_true", help="keep the scratch folder (firmware, ULog, "
@@ -645,7 +668,7 @@ def run(args: argparse.Namespace) -> int:
           f"speed-up {args.speedup:g}", flush=True)
     try:
         res = fly(sc, binary=tarball, baseline=args.baseline, speedup=args.speedup, sets=args.set, work=work,
-                  instance=args.instance)
+                  instance=args.instance, px4_shell=args.px4_shell)
     except HarnessError as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 1
