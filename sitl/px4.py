@@ -42,6 +42,7 @@ from __future__ import annotations
 
 import argparse
 import contextlib
+import functools
 import math
 import os
 import shutil
@@ -346,6 +347,17 @@ class Px4Pilot(Pilot):
         if self.params[name][0] != (value if ptype != MAV_PARAM_TYPE_REAL32 else np.float32(value)):
             raise HarnessError(f"PX4 took {name} = {self.params[name][0]:g}, not {value:g}")
 
+    def ensure_params(self, params: dict[str, float]) -> None:
+        """After the reboot: each parameter as set, else set again (once, PX4 lost a parameters.bson write
+        on a SIGTERM shortly after the sets; EKF2_EV_CTRL and the others take effect at run time)."""
+        for name, value in params.items():
+            self.params.pop(name, None)
+            self.wait_until(functools.partial(self._read_param, name), 20, f"parameter {name}")
+            got, ptype = self.params[name]
+            if got != (value if ptype != MAV_PARAM_TYPE_REAL32 else np.float32(value)):
+                self.live.add(self.t_s, "param", f"{name} was {got:g} after the reboot: set again")
+                self.set_param(name, value)
+
     def _read_param(self, name: str) -> bool:
         if name in self.params:
             return True
@@ -547,7 +559,7 @@ def fly(sc: ApScenario, *, binary: Path, baseline: bool = False, speedup: float 
                 try:
                     pilot.boot()
                     pilot.set_params(params)
-                    pilot.wait_sim(1.0)  # PX4 saves parameters.bson shortly after a change
+                    pilot.wait_sim(3.0)  # PX4 saves parameters.bson shortly after a change
                 finally:
                     pilot.m.close()
                 procs.stop_autopilot()
@@ -562,6 +574,8 @@ def fly(sc: ApScenario, *, binary: Path, baseline: bool = False, speedup: float 
                 procs.start_companion(comp_sets, wd / "records")
             pilot = Px4Pilot(procs.instance, live, procs, wall_limit)
             try:
+                pilot.boot()
+                pilot.ensure_params(params)
                 pilot.fly(sc, with_companion=not baseline)
             except HarnessError as exc:
                 live.abort_reason = str(exc)
