@@ -266,8 +266,9 @@ def run_job(job: tuple[str, int, list[str], bool]) -> dict[str, Any]:
 def run_job_service(job: tuple[str, int, list[str], bool]) -> dict[str, Any]:
     """One scenario and seed through the service path: each variant's FilterConfig is the base of the
     service's core (``Core(filter_base=...)``; the service's own keys still apply: its lever arm, its DOP
-    threshold, its origin), ``default`` is the service exactly as shipped; scored on the estimates the
-    service sends (30 Hz) against the truth, over the same outage windows."""
+    threshold, its origin), ``default`` is the service as shipped but for ``safety.stop_action = "inflate"``
+    (every variant keeps sending through the outage, so each is scored on all of it); scored on the estimates
+    the service sends (30 Hz) against the truth, over the same outage windows."""
     name, seed, variants, _ = job
     from sitl.offline import offline_config, run_offline
     from sitl.replay_source import from_scenario
@@ -282,7 +283,11 @@ def run_job_service(job: tuple[str, int, list[str], bool]) -> dict[str, Any]:
     faults: dict[str, int] = {}
     for v in variants:
         base = None if v == "default" else variant_config(v, flight)
-        res = run_offline(inp, cfg=offline_config(inp.service_settings()), filter_base=base)
+        # the safety net keeps sending (with its largest covariance) where it would stop vouching, so that the
+        # estimator is scored over the whole outage: with "silence" a diverging variant sends nothing and its
+        # few early estimates score well (the benchmark on cruise-jam15: 0.88 m over the first 4 s of 15)
+        res = run_offline(inp, cfg=offline_config(inp.service_settings(), sets=["safety.stop_action=inflate"]),
+                          filter_base=base)
         metrics[v] = [{"rms": o.h_rms_m, "max": o.h_max_m, "final": o.h_end_m} for o in res.score.outages]
         faults[v] = int(res.score.extra.get("core_counters", {}).get("filter_fault", 0))
     truth = flight.truth
