@@ -165,6 +165,7 @@ def filter_config_from(cfg: Config, base: FilterConfig | None = None) -> FilterC
     return fc.replace(**changes)
 
 
+PX4_IMU_TYPES = ("SCALED_IMU", "RAW_IMU", "HIGHRES_IMU", "SCALED_IMU2", "SCALED_IMU3")  # see Core._imu_preference
 DIRECT = "direct"  # the queue's name for a direct serial sensor's sample (drivers/sources.py)
 NIS_LOG_LEN = 200_000  # NIS values kept per channel (about 2.7 h of 10 Hz GNSS and 20 Hz attitude)
 NIS_DIAG_WINDOW = 100  # the medians of the diagnostics and the stats line: the last 100 per channel (~10 s)
@@ -470,8 +471,9 @@ class Core:
         if kind in ("HIGHRES_IMU", "RAW_IMU") and int(getattr(msg, "id", 0)) != 0:
             self.counters["imu_other_instance"] += 1  # IMU2/IMU3 of a multi-IMU autopilot: not ours
             return
+        pref = self._imu_preference()
         if self.imu_kind is None or (
-            self.cfg["inputs.imu_message"] == "auto" and IMU_TYPES.index(kind) < IMU_TYPES.index(self.imu_kind)
+            self.cfg["inputs.imu_message"] == "auto" and pref.index(kind) < pref.index(self.imu_kind)
             and self.imu_count < 50
         ):
             if self.imu_kind != kind:
@@ -1266,6 +1268,15 @@ class Core:
                             ("RESETS", float(self.reset_counter))):
             self.emit("all", self.enc.named_value_float(t_ms, name, value))
 
+    def _imu_preference(self) -> tuple[str, ...]:
+        """IMU messages in order of preference (``inputs.imu_message = "auto"``). PX4's HIGHRES_IMU is its IMU
+        minus EKF2's own bias estimates, which our estimate shapes: integrating it closes a loop through EKF2
+        (matched to a thousandth on every PX4 SIH flight; the worst flights used it), so on PX4 the raw
+        SCALED_IMU comes first. ArduPilot's HIGHRES_IMU is its calibrated IMU, not corrected by EKF3."""
+        if self.ap_kind == "px4":
+            return PX4_IMU_TYPES
+        return IMU_TYPES
+
     def _request_streams(self, host_us: int, force: bool = False) -> None:
         if not self.cfg["inputs.request_streams"] or self.ap_sysid is None:
             return
@@ -1273,7 +1284,7 @@ class Core:
         if not self.direct_imu:
             imu = self.cfg["inputs.imu_message"]
             att = self.cfg["inputs.attitude_message"]
-            wanted.append(("HIGHRES_IMU" if imu == "auto" else imu, IMU_TYPES if imu == "auto" else (imu,),
+            wanted.append((self._imu_preference()[0] if imu == "auto" else imu, IMU_TYPES if imu == "auto" else (imu,),
                            float(self.cfg["inputs.imu_rate_hz"])))
             wanted.append(("ATTITUDE_QUATERNION" if att == "auto" else att, ATT_TYPES if att == "auto" else (att,),
                            float(self.cfg["inputs.attitude_rate_hz"])))
@@ -1300,8 +1311,17 @@ class Core:
 
     # -------------------------------------------------------------------- TIMESYNC, params, commands to us
     def _on_timesync(self, msg: Any, host_us: int, link: str) -> None:
-        if msg.tc1 == 0:  # a request: answer with our clock (host monotonic ns), ts1 echoed
-            self.emit(link, self.enc.timesync(host_us * 1000, int(msg.ts1)))
+        if msg.tc1 == 0:
+            # a request: answered with our clock as we map it onto the autopilot's (ns), ts1 echoed. PX4 converts
+            # the usec stamps we send through the offset its TIMESYNC measures, and ours are already on its
+            # clock: answered with the host clock, the two differed by ~24000 s and once PX4's sync converged
+            # EKF2 dropped our estimates and landed (sitl px4, 2026-12-17). So our clock must read as the
+            # autopilot's; before we have a mapping, no answer (PX4 then stamps on arrival, unsynchronised)
+            t_ap_us = self.mapper.to_autopilot_us(host_us)
+            if t_ap_us is None:
+                self.counters["timesync_unanswered"] += 1
+                return
+            self.emit(link, self.enc.timesync(t_ap_us * 1000, int(msg.ts1)))
         elif int(msg.ts1) in self._timesync_sent:
             self.mapper.observe_timesync(int(msg.ts1), int(msg.tc1), host_us * 1000)
 

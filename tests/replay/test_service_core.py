@@ -161,13 +161,15 @@ class TestLinkServices:
         assert b.core.counters["stream_rerequest"] >= 1
 
     def test_timesync_answered(self) -> None:
-        """TIMESYNC with tc1 = 0 is answered with our clock and ts1 echoed."""
+        """TIMESYNC with tc1 = 0 is answered with ts1 echoed and our clock as mapped onto the autopilot's (PX4
+        converts our stamps, already on its clock, through the offset it measures: it must come out ~0)."""
         b = Bench()
         b.run(1.0)
         b.peer.send(b.peer.mav.timesync_encode(0, 123456789))
         b.deliver()
         replies = [m for m in b.peer.of_type("TIMESYNC") if m.ts1 == 123456789]
-        assert replies and replies[0].tc1 > 0
+        assert replies
+        assert abs(replies[0].tc1 / 1000 - b.peer.now_us) < 50_000  # the autopilot's own time, within 50 ms
 
     def test_unacknowledged_source_switch_gives_up_loudly(self) -> None:
         """No COMMAND_ACK at all: 1 + retries sends, then an error STATUSTEXT."""
@@ -336,3 +338,29 @@ class TestResetCounterAcrossStarts:
         a, b, c = (next_reset_counter(cfg) for _ in range(3))
         assert b == (a + 1) % 256 and c == (b + 1) % 256
         assert (tmp_path / ".reset_counter").read_text().strip() == str(c)
+
+
+@pytest.mark.parametrize("autopilot, chosen", [(mav2.MAV_AUTOPILOT_PX4, "SCALED_IMU"),
+                                               (mav2.MAV_AUTOPILOT_ARDUPILOTMEGA, "HIGHRES_IMU")])
+def test_imu_message_by_autopilot(autopilot: int, chosen: str) -> None:
+    """PX4's HIGHRES_IMU is corrected by EKF2's biases (which our estimate shapes): on PX4 the raw SCALED_IMU is
+    taken and requested; on ArduPilot HIGHRES_IMU (its calibrated IMU, not EKF3-corrected)."""
+    from sitl.offline import _QuietLog, offline_config
+
+    sent: list[Any] = []
+    core = Core(offline_config(), _QuietLog(), lambda dest, m: sent.append(m))
+    mav = mav2.MAVLink(None, srcSystem=1, srcComponent=1)
+
+    def deliver(m: Any, host_us: int) -> None:
+        core.on_message(mav2.MAVLink(None).decode(bytearray(m.pack(mav))), host_us, "autopilot")
+
+    deliver(mav.heartbeat_encode(mav2.MAV_TYPE_HELICOPTER, autopilot, 0, 0, mav2.MAV_STATE_ACTIVE), 1_000_000)
+    core.tick(1_000_000)
+    for k in range(20):
+        t_us = 2_000_000 + 10_000 * k
+        deliver(mav.highres_imu_encode(t_us, 0, 0, -9.8, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0x1FF), t_us)
+        deliver(mav.scaled_imu_encode(t_us // 1000, 0, 0, -1000, 0, 0, 0, 0, 0, 0), t_us)
+    assert core.imu_kind == chosen
+    asked = [m for m in sent if m.get_type() == "COMMAND_LONG" and m.command == mav2.MAV_CMD_SET_MESSAGE_INTERVAL]
+    ids = {int(m.param1) for m in asked}
+    assert (mav2.MAVLINK_MSG_ID_SCALED_IMU if chosen == "SCALED_IMU" else mav2.MAVLINK_MSG_ID_HIGHRES_IMU) in ids
