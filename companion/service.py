@@ -1284,7 +1284,11 @@ class Core:
         if not self.direct_imu:
             imu = self.cfg["inputs.imu_message"]
             att = self.cfg["inputs.attitude_message"]
-            wanted.append((self._imu_preference()[0] if imu == "auto" else imu, IMU_TYPES if imu == "auto" else (imu,),
+            pref = self._imu_preference()
+            # "auto": any IMU message flowing will do, except on PX4, whose default HIGHRES_IMU stream must not
+            # stand in for the raw SCALED_IMU (Core._imu_preference)
+            family = (pref[0],) if self.ap_kind == "px4" else IMU_TYPES
+            wanted.append((pref[0] if imu == "auto" else imu, family if imu == "auto" else (imu,),
                            float(self.cfg["inputs.imu_rate_hz"])))
             wanted.append(("ATTITUDE_QUATERNION" if att == "auto" else att, ATT_TYPES if att == "auto" else (att,),
                            float(self.cfg["inputs.attitude_rate_hz"])))

@@ -356,11 +356,21 @@ def test_imu_message_by_autopilot(autopilot: int, chosen: str) -> None:
 
     deliver(mav.heartbeat_encode(mav2.MAV_TYPE_HELICOPTER, autopilot, 0, 0, mav2.MAV_STATE_ACTIVE), 1_000_000)
     core.tick(1_000_000)
-    for k in range(20):
+
+    def asked() -> set[int]:
+        return {int(m.param1) for m in sent
+                if m.get_type() == "COMMAND_LONG" and m.command == mav2.MAV_CMD_SET_MESSAGE_INTERVAL}
+
+    # PX4 streams HIGHRES_IMU on its own: the raw one must still be asked for while it flows
+    for k in range(10):
+        t_us = 2_000_000 + 10_000 * k
+        deliver(mav.highres_imu_encode(t_us, 0, 0, -9.8, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0x1FF), t_us)
+    sent.clear()
+    core.tick(2_100_000)
+    core.tick(2_100_000 + int(core.cfg["inputs.stream_timeout_s"] * 1e6) + 1)
+    assert (mav2.MAVLINK_MSG_ID_SCALED_IMU in asked()) == (chosen == "SCALED_IMU")
+    for k in range(10, 30):
         t_us = 2_000_000 + 10_000 * k
         deliver(mav.highres_imu_encode(t_us, 0, 0, -9.8, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0x1FF), t_us)
         deliver(mav.scaled_imu_encode(t_us // 1000, 0, 0, -1000, 0, 0, 0, 0, 0, 0), t_us)
     assert core.imu_kind == chosen
-    asked = [m for m in sent if m.get_type() == "COMMAND_LONG" and m.command == mav2.MAV_CMD_SET_MESSAGE_INTERVAL]
-    ids = {int(m.param1) for m in asked}
-    assert (mav2.MAVLINK_MSG_ID_SCALED_IMU if chosen == "SCALED_IMU" else mav2.MAVLINK_MSG_ID_HIGHRES_IMU) in ids
