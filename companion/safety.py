@@ -59,6 +59,10 @@ class SafetyConfig:
     dr_attitude: str = "filter"  # "filter": rotate with the filter's attitude; "gyro": integrate the gyros
     limits: MonitorLimits = field(default_factory=MonitorLimits)
     fault_acc_bias_mps2: float = 0.0  # TEST ONLY (faults.estimator_acc_bias_mps2)
+    # the sigma limit also on the filter's own sigma, not the bound alone: for an autopilot that does not act on
+    # the covariance it is told (PX4's EKF2 fuses each estimate as independent: 70-127 m sent, its own eph
+    # 6-8 m, no failsafe, 110-380 m off on the SIH flights), so what we cannot vouch for must not be sent
+    stop_on_sent_sigma: bool = False
 
 
 @dataclass(frozen=True, slots=True)
@@ -156,6 +160,8 @@ class SafetyNet:
             # knowingly pessimistic (its gyro bias random walk is raised to follow a drifting bias; 100 m after
             # 30 s on the SITL flights whose error was 1-10 m), and would stop a nominal outage for nothing
             why = f"error bound {bound_m:.0f} m above {self.cfg.max_sigma_m:g} m"
+        elif self.cfg.stop_on_sent_sigma and ps > self.cfg.max_sigma_m:
+            why = f"sigma {ps:.0f} m above {self.cfg.max_sigma_m:g} m (an autopilot that does not act on it)"
         elif self.monitor is not None:
             v = self.monitor.check(st.t_us, st.pos_ned_m, st.vel_ned_mps)
             self.last_verdict = v

@@ -316,6 +316,7 @@ class Core:
                                  acc_disagreement_mps2=float(c["safety.dr_acc_disagreement_mps2"]),
                                  gyro_bias_sigma_radps=float(c["safety.dr_gyro_bias_sigma_radps"])),
             fault_acc_bias_mps2=float(c["faults.estimator_acc_bias_mps2"]),
+            stop_on_sent_sigma=self.ap_kind == "px4",  # EKF2 does not act on the covariance it is told
         )
 
     def _filter_config_for(self, cfg: Config) -> FilterConfig:
@@ -437,8 +438,9 @@ class Core:
             self.ap_sysid = sysid
         self.enc.sysid = self.ap_sysid
         self.ap_compid = compid
-        if kind != "other" or self.ap_kind is None:
+        if (kind != "other" or self.ap_kind is None) and kind != self.ap_kind:
             self.ap_kind = kind
+            self.safety.cfg = self._safety_config()  # the PX4 stop rule follows the autopilot (safety.py)
         self.ap_heard_host_us = host_us
         self.log.info("autopilot", sysid=self.ap_sysid, compid=compid, kind=self.ap_kind)
         if first:
@@ -1287,7 +1289,7 @@ class Core:
             pref = self._imu_preference()
             # "auto": any IMU message flowing will do, except on PX4, whose default HIGHRES_IMU stream must not
             # stand in for the raw SCALED_IMU (Core._imu_preference)
-            family = (pref[0],) if self.ap_kind == "px4" else IMU_TYPES
+            family: tuple[str, ...] = (pref[0],) if self.ap_kind == "px4" else IMU_TYPES
             wanted.append((pref[0] if imu == "auto" else imu, family if imu == "auto" else (imu,),
                            float(self.cfg["inputs.imu_rate_hz"])))
             wanted.append(("ATTITUDE_QUATERNION" if att == "auto" else att, ATT_TYPES if att == "auto" else (att,),

@@ -75,6 +75,19 @@ class TestEpisode:
         a = net.assess(nav(14 * S))
         assert not a.vouch and "error bound" in a.stopped_now
 
+    @pytest.mark.parametrize("on_sent", [False, True])
+    def test_for_px4_the_filters_own_sigma_stops_it_too(self, on_sent: bool) -> None:
+        """The bound is small (10 s in, about 2.6 m) but the filter itself says 40 m: for an autopilot that acts on
+        the covariance (ArduPilot) that is sent and vouched for; for PX4, whose EKF2 does not act on it, it is
+        not sent at all (stop_on_sent_sigma, set by the service when the autopilot is PX4)."""
+        net = SafetyNet(SafetyConfig(max_sigma_m=30.0, monitor=False, stop_on_sent_sigma=on_sent))
+        net.start(nav(0), FCFG)
+        a = net.assess(nav(10 * S, pos_var_m2=40.0**2))
+        assert a.pos_sigma_m == pytest.approx(40.0 * math.sqrt(2.0), rel=0.05) or a.pos_sigma_m >= 40.0
+        assert a.vouch is (not on_sent)
+        if on_sent:
+            assert "sigma" in a.stopped_now and "does not act" in a.stopped_now
+
     def test_monitor_catches_a_corrupted_filter(self) -> None:
         """The filter says 'accelerating at 0.2 m/s^2' while the IMU says at rest: stopped within 4 s."""
         net = SafetyNet(SafetyConfig())
