@@ -317,6 +317,11 @@ SCHEMA: tuple[Key, ...] = (
         "stop vouching when the growth bound exceeds this (ArduPilot flies on whatever sigma we send, up to "
         "the 100 m it can be told: measured 36-65 m off the waypoint and 'healthy' after a 60 s loss at 100 m)",
         1, 10000, param="NAV_MAX_SIGMA"),
+    Key("safety", "px4_outage", str, "stop", "",
+        "on a PX4 autopilot during a GNSS outage: stop (stop vouching at the outage start, so that EKF2 fails "
+        "safe as it does alone: every PX4 SIH flight vouched through a 30 s loss ended 20-380 m off with EKF2 "
+        "'valid', docs/accuracy.md) or vouch (as on ArduPilot, with the sigma limit on the sent sigma too)",
+        choices=("stop", "vouch")),
     Key("safety", "stop_action", str, "silence", "",
         "how to stop vouching: silence (send no estimate: measured to make EKF3 fail safe) or inflate (keep "
         "sending with the largest covariance: measured NOT to, docs/autopilot-setup.md)",

@@ -63,6 +63,8 @@ class SafetyConfig:
     # the covariance it is told (PX4's EKF2 fuses each estimate as independent: 70-127 m sent, its own eph
     # 6-8 m, no failsafe, 110-380 m off on the SIH flights), so what we cannot vouch for must not be sent
     stop_on_sent_sigma: bool = False
+    # stop vouching as soon as an outage starts (safety.px4_outage = "stop" on a PX4: EKF2 then fails safe as alone)
+    stop_at_outage_start: bool = False
 
 
 @dataclass(frozen=True, slots=True)
@@ -153,7 +155,9 @@ class SafetyNet:
             return Assessment(False, "", ps, vs)
         why = ""
         t_s = b.elapsed_s(st.t_us)
-        if t_s > self.cfg.max_outage_s:
+        if self.cfg.stop_at_outage_start:
+            why = "the autopilot (PX4) is not kept safe through an outage by our estimate (safety.px4_outage)"
+        elif t_s > self.cfg.max_outage_s:
             why = f"outage {t_s:.0f} s longer than {self.cfg.max_outage_s:g} s"
         elif (bound_m := b.pos_sigma_m(st.t_us)) > self.cfg.max_sigma_m:
             # the bound itself, not floored by the filter's own sigma: for an autopilot IMU the filter's P is

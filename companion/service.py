@@ -317,6 +317,7 @@ class Core:
                                  gyro_bias_sigma_radps=float(c["safety.dr_gyro_bias_sigma_radps"])),
             fault_acc_bias_mps2=float(c["faults.estimator_acc_bias_mps2"]),
             stop_on_sent_sigma=self.ap_kind == "px4",  # EKF2 does not act on the covariance it is told
+            stop_at_outage_start=self.ap_kind == "px4" and c["safety.px4_outage"] == "stop",
         )
 
     def _filter_config_for(self, cfg: Config) -> FilterConfig:

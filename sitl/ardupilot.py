@@ -598,6 +598,9 @@ def check_limits(s: FlightScore, lim: Limits) -> list[str]:
     if not s.completed:
         bad.append(f"mission not completed: {s.abort_reason}")
     tr = s.companion if s.companion is not None else s.ekf3
+    if lim.pre_window_rms_m is not None and not s.ekf3_pre_window_rms_m <= lim.pre_window_rms_m:
+        bad.append(f"{s.ekf_name} {s.ekf3_pre_window_rms_m:.2f} m RMS before the GNSS event "
+                   f"> {lim.pre_window_rms_m:g} m")
     if lim.failsafe:
         if s.failsafe_t_s is None:
             bad.append("the autopilot did not fail safe")
@@ -609,9 +612,6 @@ def check_limits(s: FlightScore, lim: Limits) -> list[str]:
     if s.failsafe_t_s is not None and not lim.failsafe_ok and not (lim.failsafe_after_window_ok
                                                                    and s.failsafe_t_s > s.window_s[1]):
         bad.append(f"failsafe at {s.failsafe_t_s:.1f} s: {s.failsafe_text}")
-    if lim.pre_window_rms_m is not None and not s.ekf3_pre_window_rms_m <= lim.pre_window_rms_m:
-        bad.append(f"{s.ekf_name} {s.ekf3_pre_window_rms_m:.2f} m RMS before the GNSS event "
-                   f"> {lim.pre_window_rms_m:g} m")
     if s.ekf3_unhealthy_s > 1.0 and not lim.failsafe_ok:
         bad.append(f"{s.ekf_name} without a good horizontal position for {s.ekf3_unhealthy_s:.1f} s of the window")
     if tr is None:

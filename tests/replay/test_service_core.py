@@ -374,4 +374,6 @@ def test_imu_message_by_autopilot(autopilot: int, chosen: str) -> None:
         deliver(mav.highres_imu_encode(t_us, 0, 0, -9.8, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0x1FF), t_us)
         deliver(mav.scaled_imu_encode(t_us // 1000, 0, 0, -1000, 0, 0, 0, 0, 0, 0), t_us)
     assert core.imu_kind == chosen
-    assert core.safety.cfg.stop_on_sent_sigma is (autopilot == mav2.MAV_AUTOPILOT_PX4)  # EKF2 ignores our sigma
+    px4 = autopilot == mav2.MAV_AUTOPILOT_PX4
+    assert core.safety.cfg.stop_on_sent_sigma is px4  # EKF2 does not act on our sigma
+    assert core.safety.cfg.stop_at_outage_start is px4  # safety.px4_outage = "stop" by default

@@ -88,6 +88,15 @@ class TestEpisode:
         if on_sent:
             assert "sigma" in a.stopped_now and "does not act" in a.stopped_now
 
+    def test_stop_at_the_outage_start(self) -> None:
+        """safety.px4_outage = "stop" on a PX4: not vouched from the first estimate of the episode on; before it
+        (anchored to GNSS) the estimate passes."""
+        net = SafetyNet(SafetyConfig(stop_at_outage_start=True))
+        assert net.assess(nav(0)).vouch
+        net.start(nav(0), FCFG)
+        a = net.assess(nav(10_000))
+        assert not a.vouch and "PX4" in a.stopped_now and not net.vouching
+
     def test_monitor_catches_a_corrupted_filter(self) -> None:
         """The filter says 'accelerating at 0.2 m/s^2' while the IMU says at rest: stopped within 4 s."""
         net = SafetyNet(SafetyConfig())
