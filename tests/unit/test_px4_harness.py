@@ -188,18 +188,26 @@ def test_pre_window_limit() -> None:
     assert any("0.10 m RMS before the GNSS event > 0.05 m" in m for m in check_limits(s, Limits(pre_window_rms_m=0.05)))
 
 
-def test_ci_limits_of_px4_loss30_hold_what_is_true_today() -> None:
-    """px4-loss30's [ci]: the mission completes and EKF2 is within 1.5 m before the loss; a failsafe and the
-    window figures are reported, not counted (the [ci] note says why)."""
+def test_ci_limits_of_px4_loss30_hold_the_safety_behaviour() -> None:
+    """px4-loss30's [ci]: the service stops vouching at the outage start on a PX4, so EKF2 must fail safe before
+    15 m of error and never call its position good at 50 m; and it must be within 1.5 m before the loss."""
     sc = load_px4_scenario("px4-loss30")
-    live, tr = _flight(100.0, 100.0)
-    live.add(60.0, "failsafe", "Failsafe activated", echo=False)
-    s = score_tracks(sc, live, tr["truth"], tr["ekf2"], tr["companion"], np.ones(len(tr["ekf2"].t_s), bool),
-                     baseline=False, speedup=1.0, ekf_name="EKF2")
-    assert check_limits(s, sc.ci_limits) == []
-    assert check_limits(s, sc.limits) != []
+    ok = np.ones(1000, bool)
+
+    def scored(err_ekf_m: float, failsafe_at_s: float | None) -> list[str]:
+        live, tr = _flight(err_ekf_m, 0.3)
+        if failsafe_at_s is not None:
+            live.add(failsafe_at_s, "failsafe", "Failsafe activated", echo=False)
+        s = score_tracks(sc, live, tr["truth"], tr["ekf2"], tr["companion"], ok, baseline=False, speedup=1.0,
+                         ekf_name="EKF2")
+        return check_limits(s, sc.ci_limits)
+
+    assert scored(5.0, 46.0) == []  # as flown: Failsafe +6.2 s at 5.1 m
+    assert any("did not fail safe" in m for m in scored(5.0, None))  # vouched through: a flyaway
+    assert any("m of error > 15 m" in m for m in scored(40.0, 46.0))  # failed safe too late
+    live, tr = _flight(5.0, 0.3)
+    live.add(46.0, "failsafe", "Failsafe activated", echo=False)
     live.completed, live.abort_reason = False, "timed out"
-    assert check_limits(s, sc.ci_limits) == []  # the score was taken before: re-score
     s2 = score_tracks(sc, live, tr["truth"], tr["ekf2"], tr["companion"], None, baseline=False, speedup=1.0,
                       ekf_name="EKF2")
     assert any("not completed" in m for m in check_limits(s2, sc.ci_limits))
