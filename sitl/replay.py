@@ -230,13 +230,15 @@ def collect_estimates(received: list[Received]) -> tuple[Estimates, list[str]]:
     vpe = [r for r in received if r.msg.get_type() == "VISION_POSITION_ESTIMATE"]
     use_odo = not vpe
     rows = vpe or [r for r in received if r.msg.get_type() == "ODOMETRY"]
-    t, pos, sig, rc, wall = [], [], [], [], []
+    t, pos, sig, rc, wall, var_ne = [], [], [], [], [], []
     for r in rows:
         m = r.msg
         t.append(m.usec if not use_odo else m.time_usec)
         pos.append((m.x, m.y, m.z))
         cov = m.covariance if not use_odo else m.pose_covariance
-        sig.append(math.sqrt(cov[0] + cov[6] + cov[11]) if cov and math.isfinite(cov[0]) else math.nan)
+        ok = bool(cov) and math.isfinite(cov[0])
+        sig.append(math.sqrt(cov[0] + cov[6] + cov[11]) if ok else math.nan)
+        var_ne.append((cov[0], cov[6]) if ok else (math.nan, math.nan))
         rc.append(m.reset_counter)
         wall.append(r.wall_s)
     vse = [r.msg for r in received if r.msg.get_type() == "VISION_SPEED_ESTIMATE"]
@@ -248,6 +250,7 @@ def collect_estimates(received: list[Received]) -> tuple[Estimates, list[str]]:
         np.array(wall, dtype=np.float64),
         np.array([m.usec for m in vse], dtype=np.int64),
         np.array([(m.x, m.y, m.z) for m in vse], dtype=np.float64).reshape(-1, 3),
+        np.array(var_ne, dtype=np.float64).reshape(-1, 2),
     )
     return est, statustexts(received)
 

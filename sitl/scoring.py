@@ -34,6 +34,7 @@ class Estimates:
     rx_wall_s: FloatArray  # (N,) receive time on the replay's monotonic clock
     vel_t_us: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=np.int64))
     vel_ned_mps: FloatArray = field(default_factory=lambda: np.zeros((0, 3)))
+    pos_var_ne_m2: FloatArray = field(default_factory=lambda: np.zeros((0, 2)))  # (N, 2) sent north/east variance
 
     @classmethod
     def empty(cls) -> Estimates:
@@ -52,6 +53,11 @@ class OutageScore:
     v_end_m: float
     max_gap_s: float
     reconverge_s: float  # time after the window until the horizontal error is back under the threshold
+    # the sent covariance against the truth (simulator only): horizontal NEES e_n^2/var_n + e_e^2/var_e
+    # (2 dof: median 1.39 when honest), and the share of estimates above its 99 % point (9.21): how often the
+    # autopilot was told a confidence the error broke
+    h_nees_median: float = math.nan
+    h_overconfident_share: float = math.nan
 
 
 @dataclass(slots=True)
@@ -87,6 +93,31 @@ def _nanmax(x: FloatArray) -> float:
     return float(np.max(x)) if x.size else math.nan
 
 
+NEES_H_99 = 9.21  # chi-square 2 dof, 99 %
+
+
+def _nees_h(inp: ReplayInput, est: Estimates) -> FloatArray | None:
+    """Horizontal NEES of each estimate against the truth with the covariance it was sent with; None unless
+    the reference is the simulator's truth and the covariances were received."""
+    if inp.reference.kind != "truth" or len(est.pos_var_ne_m2) != len(est.t_us) or not len(est.t_us):
+        return None
+    d = est.pos_ned_m[:, :2] - inp.reference.pos_at(est.t_us)[:, :2]
+    var = est.pos_var_ne_m2
+    with np.errstate(divide="ignore", invalid="ignore"):
+        out: FloatArray = np.where((var > 0).all(axis=1), (d**2 / var).sum(axis=1), np.nan)
+    return out
+
+
+def _median(x: FloatArray) -> float:
+    x = x[np.isfinite(x)]
+    return float(np.median(x)) if x.size else math.nan
+
+
+def _share_above(x: FloatArray, limit: float) -> float:
+    x = x[np.isfinite(x)]
+    return float(np.mean(x > limit)) if x.size else math.nan
+
+
 def errors(inp: ReplayInput, est: Estimates) -> tuple[FloatArray, FloatArray]:
     """Horizontal and vertical error of each estimate against the reference (NaN where none)."""
     ref = inp.reference.pos_at(est.t_us)
@@ -108,6 +139,7 @@ def score(
     t0, t1 = inp.span_us
     out_of_base = int(np.sum((t < t0) | (t > t1))) if n else 0
     eh, ev = errors(inp, est) if n else (np.zeros(0), np.zeros(0))
+    nees = _nees_h(inp, est)
     in_any = np.zeros(n, dtype=bool)
     for a, b in inp.outages:
         in_any |= (t >= a) & (t < b)
@@ -147,6 +179,8 @@ def score(
                 v_end_m=float(ev[end_idx[-1]]) if end_idx.size else math.nan,
                 max_gap_s=gap,
                 reconverge_s=rec,
+                h_nees_median=_median(nees[m]) if nees is not None else math.nan,
+                h_overconfident_share=_share_above(nees[m], NEES_H_99) if nees is not None else math.nan,
             )
         )
     span_s = (t[-1] - t[0]) / 1e6 if n > 1 else math.nan
@@ -192,6 +226,7 @@ def table(s: Score) -> str:
         f"| largest output gap | {s.max_gap_s:.3f} s |",
         f"| normal-period error H / V rms | {s.normal_h_rms_m:.2f} / {s.normal_v_rms_m:.2f} m |",
         _nis_row(s),
+        _nees_row(s),
         _latency_row(s),
         f"| reset_counter changes | {s.reset_counter_changes} |",
         f"| non-finite estimates | {s.nonfinite} |",
@@ -201,6 +236,14 @@ def table(s: Score) -> str:
     for text in s.statustext[:20]:
         lines.append(f"|  | {text} |")
     return "\n".join(lines)
+
+
+def _nees_row(s: Score) -> str:
+    name = "| sent covariance vs truth in each outage: horizontal NEES median / share above its 99 % point |"
+    vals = [(o.h_nees_median, o.h_overconfident_share) for o in s.outages]
+    if not vals or not any(math.isfinite(m) for m, _ in vals):
+        return f"{name} simulator only (needs the truth and the covariance sent) |"
+    return name + " " + "; ".join(f"{m:.2f} / {100 * f:.0f} %" for m, f in vals) + " (honest: 1.39 / 1 %) |"
 
 
 def _nis_row(s: Score) -> str:

@@ -11,6 +11,7 @@ NAMED_VALUE_FLOAT NIS_VEL / NIS_POS, the stats line) follow the noise the filter
 
 from __future__ import annotations
 
+import math
 from pathlib import Path
 
 import numpy as np
@@ -105,3 +106,21 @@ def test_nis_medians_follow_the_assumed_noise(flight: ReplayInput, runs: dict[st
     nis_t = tight.score.extra["nis_median"]
     assert nis_t["gnss_pos"] > 10 * nis["gnss_pos"] and nis_t["gnss_vel"] > 5 * nis["gnss_vel"]
     assert 0.3 < nis_t["gnss_pos"] < 3.0  # about the 3-dof median (2.37) within the sim's own mismatch
+
+
+def test_nees_of_what_is_sent_against_the_truth(flight: ReplayInput, runs: dict[str, ReplayResult]) -> None:
+    """The replay score holds the covariance the service sent to the truth (simulator): the product through
+    this outage is honest (few estimates beyond the 99 % point); the same estimates told 100x more confident
+    (variances / 1e4) are caught as overconfident."""
+    import dataclasses
+
+    from sitl.scoring import score
+
+    res = runs["default"]
+    o = res.score.outages[0]
+    assert math.isfinite(o.h_nees_median) and 0.0 <= o.h_overconfident_share <= 0.05
+    est = res.estimates
+    cocky = dataclasses.replace(est, pos_var_ne_m2=est.pos_var_ne_m2 / 1e4)
+    o2 = score(flight, cocky).outages[0]
+    assert o2.h_nees_median == pytest.approx(1e4 * o.h_nees_median, rel=1e-6)
+    assert o2.h_overconfident_share > 0.5
