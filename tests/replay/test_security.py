@@ -282,8 +282,10 @@ class TestNothingFromMessages:
     """FTP, log download/erase and storage commands addressed to the companion do nothing."""
 
     def test_no_files_written_or_read(self, run: Run, tmp_path_factory: pytest.TempPathFactory) -> None:
-        """The record folder holds only the flight record and the reset counter; no file appears elsewhere."""
-        assert run.before and all(n.endswith(".tlog") for n in run.before)
+        """The record folder holds only the flight record (with its clock sidecar) and the reset counter; no file
+        appears elsewhere."""
+        assert run.before and all(n.endswith((".tlog", ".clock.json")) for n in run.before)
+        assert any(n.endswith(".tlog") for n in run.before)
         base = run.folder.parent
         assert not (base / "evil2.txt").exists()
         assert not list(base.rglob("evil*.txt"))
