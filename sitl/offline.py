@@ -140,7 +140,7 @@ def rerun_record(records: Sequence[Path], cfg: Config, emit: Callable[[str, Any]
                                               SERIAL_DEVICE["nmea"]: NmeaSource}
     sources: dict[int, SensorSource] = {}
     own = (core.enc.sysid, core.enc.compid)
-    next_tick: int | None = None
+    tick: list[int | None] = [None]  # the next ticker time (host µs), carried from one file to the next
 
     def on_sample(sample: object) -> None:
         arrival = getattr(sample, "arrival_us", -1)
@@ -155,36 +155,45 @@ def rerun_record(records: Sequence[Path], cfg: Config, emit: Callable[[str, Any]
             except (OSError, ValueError, KeyError, TypeError):
                 offset_us = 0
         mlog = mavutil.mavlink_connection(str(rec), dialect="ardupilotmega")
-        while True:
-            m = mlog.recv_msg()
-            if m is None:
-                break
-            kind = m.get_type()
-            if kind == "BAD_DATA":
-                continue
-            stamp = getattr(m, "_timestamp", 0.0)
-            host_us = int(round(stamp * 1e6)) - offset_us if math.isfinite(stamp) else 0
-            while next_tick is not None and next_tick <= host_us:
-                core.tick(next_tick)
-                next_tick += TICK_US
-            if next_tick is None:
-                next_tick = host_us
-            mine = (m.get_srcSystem(), m.get_srcComponent()) == own
-            if mine and kind == "SERIAL_CONTROL" and int(m.device) in classes:
-                src = sources.get(int(m.device))
-                if src is None:
-                    src = classes[int(m.device)]("record", int(m.baudrate) or 115200, on_sample=on_sample,
-                                                 log=quiet, options={})
-                    sources[int(m.device)] = src
-                n = int(m.count)
-                if n == 0:
-                    src.opened(host_us)
-                else:
-                    src.feed(bytes(m.data[:n]), host_us)
-                continue
-            if mine:
-                continue  # what the companion itself sent
-            if kind == "TIMESYNC" and int(m.tc1) != 0:
-                core._timesync_sent.append(int(m.ts1))
-            core.on_message(m, host_us, "autopilot")
+        try:
+            _rerun_file(mlog, core, classes, sources, own, offset_us, on_sample, quiet, tick)
+        finally:
+            mlog.close()
     return core
+
+
+def _rerun_file(mlog: Any, core: Core, classes: dict[int, Any], sources: dict[int, Any], own: tuple[int, int],
+                offset_us: int, on_sample: Callable[[object], None], quiet: Any, tick: list[int | None]) -> None:
+    """One record file of :func:`rerun_record` (its loop; ``tick`` holds the next ticker time across files)."""
+    while True:
+        m = mlog.recv_msg()
+        if m is None:
+            break
+        kind = m.get_type()
+        if kind == "BAD_DATA":
+            continue
+        stamp = getattr(m, "_timestamp", 0.0)
+        host_us = int(round(stamp * 1e6)) - offset_us if math.isfinite(stamp) else 0
+        nxt = tick[0]
+        while nxt is not None and nxt <= host_us:
+            core.tick(nxt)
+            nxt += TICK_US
+        tick[0] = host_us if nxt is None else nxt
+        mine = (m.get_srcSystem(), m.get_srcComponent()) == own
+        if mine and kind == "SERIAL_CONTROL" and int(m.device) in classes:
+            src = sources.get(int(m.device))
+            if src is None:
+                src = classes[int(m.device)]("record", int(m.baudrate) or 115200, on_sample=on_sample,
+                                             log=quiet, options={})
+                sources[int(m.device)] = src
+            n = int(m.count)
+            if n == 0:
+                src.opened(host_us)
+            else:
+                src.feed(bytes(m.data[:n]), host_us)
+            continue
+        if mine:
+            continue  # what the companion itself sent
+        if kind == "TIMESYNC" and int(m.tc1) != 0:
+            core._timesync_sent.append(int(m.ts1))
+        core.on_message(m, host_us, "autopilot")

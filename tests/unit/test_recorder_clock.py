@@ -44,7 +44,11 @@ def test_serial_control_carries_a_sensor_chunk(tmp_path: Path) -> None:
                                     list(chunk.ljust(70, b"\0")))
     rec.write(msg.pack(mav), host_us=123_456_789)
     rec.close()
-    m = mavutil.mavlink_connection(str(rec.files[0]), dialect="ardupilotmega").recv_match(type="SERIAL_CONTROL")
+    conn = mavutil.mavlink_connection(str(rec.files[0]), dialect="ardupilotmega")
+    try:
+        m = conn.recv_match(type="SERIAL_CONTROL")
+    finally:
+        conn.close()
     assert m is not None and m.device == 100 and bytes(m.data[:m.count]) == chunk
     k = json.loads(clock_sidecar(rec.files[0]).read_text())["unix_minus_host_us"]
     assert round(m._timestamp * 1e6) - k == 123_456_789
