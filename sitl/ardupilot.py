@@ -59,6 +59,7 @@ PRE_WINDOW_S = 20.0
 # a companion whose IMU-to-estimate latency p99 (wall clock) passes this did not keep up with the simulator;
 # on an idle 2-core machine at speed-up 5 it is 3-11 ms
 STARVED_P99_MS = 50.0
+RADIUS_99_PER_SIGMA = math.sqrt(2.0 * math.log(100.0))  # 99 % radius of a 2-D Gaussian, per-axis sigmas: 3.03
 
 
 class HarnessError(RuntimeError):
@@ -466,6 +467,10 @@ class TrackScore:
     return_jump_m: float
     return_max_m: float
     sigma_end_m: float = math.nan
+    # honesty of what was sent (the companion's track): share of the window's samples whose horizontal error
+    # passed the 99 % radius of the sigma sent with them (3.03 sigma per axis, 2 dof; the sigma as the autopilot
+    # took it: ArduPilot's VISP.PErr, PX4's visual-odometry variance); ~1 % when honest
+    overconfident_share: float = math.nan
 
 
 @dataclass
@@ -524,12 +529,17 @@ def _track_score(truth: Track, tr: Track, w0: float, w1: float) -> TrackScore:
     # (a smooth convergence is not a jump; a reset to GPS is)
     idx = np.flatnonzero(ret)
     jump = float(np.max(np.abs(np.diff(err[max(idx[0] - 1, 0): idx[-1] + 1])))) if len(idx) > 1 else math.nan
-    sig = math.nan
+    sig = over = math.nan
     if tr.sigma_m is not None and inw.any():
         sig = float(tr.sigma_m[inw][-1])
+        s_w = tr.sigma_m[inw]
+        ok = np.isfinite(s_w) & np.isfinite(err[inw]) & (s_w > 0)
+        if ok.any():
+            over = float(np.mean(err[inw][ok] > RADIUS_99_PER_SIGMA * s_w[ok]))
     return TrackScore(rms_m=float(np.sqrt(np.mean(e_w ** 2))), max_m=float(np.max(e_w)),
                       end_m=float(e_w[-1]), return_jump_m=jump,
-                      return_max_m=float(np.max(err[ret])) if ret.any() else math.nan, sigma_end_m=sig)
+                      return_max_m=float(np.max(err[ret])) if ret.any() else math.nan, sigma_end_m=sig,
+                      overconfident_share=over)
 
 
 def score_flight(sc: ApScenario, live: Live, tracks: dict[str, Track], *, baseline: bool,
@@ -632,12 +642,13 @@ def table(s: FlightScore) -> str:
     rows = [f"{s.scenario} ({s.ekf_name + (' alone' if s.baseline else ' + companion')}, speed-up {s.speedup:g}); "
             f"window {s.window_s[0]:.1f}-{s.window_s[1]:.1f} s",
             "| track | RMS over window (m) | max (m) | at window end (m) | jump at return (m) | "
-            "max in 20 s after (m) | sigma sent at end (m) |",
-            "|---|---:|---:|---:|---:|---:|---:|"]
+            "max in 20 s after (m) | sigma sent at end (m) | error beyond the sent 99 % radius |",
+            "|---|---:|---:|---:|---:|---:|---:|---:|"]
     for name, t in ((s.ekf_name, s.ekf3), ("companion", s.companion)):
         if t is not None:
+            over = "-" if not math.isfinite(t.overconfident_share) else f"{100 * t.overconfident_share:.0f} %"
             rows.append(f"| {name} | {f(t.rms_m)} | {f(t.max_m)} | {f(t.end_m)} | {f(t.return_jump_m)} | "
-                        f"{f(t.return_max_m)} | {f(t.sigma_end_m)} |")
+                        f"{f(t.return_max_m)} | {f(t.sigma_end_m)} | {over} |")
     ekf = s.ekf_name
     fs = "none" if s.failsafe_t_s is None else (f"at {s.failsafe_t_s:.1f} s ({s.failsafe_t_s - s.window_s[0]:+.1f} s "
                                                 f"into the window, {ekf} error {f(s.ekf3_error_at_failsafe_m)} m): "

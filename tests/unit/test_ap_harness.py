@@ -118,3 +118,18 @@ def test_spread_over_repeated_flights() -> None:
     assert "mission limits met on 1 of 2 flights" in txt
     starved = _score(companion_timing={"stale_estimate": 3.0, "latency_p99_ms": 80.0})
     assert "NOT VALID (starved)" in spread_table([starved], lim) and "met on 0 of 1" in spread_table([starved], lim)
+
+
+def test_share_of_the_window_beyond_the_sent_99_percent_radius() -> None:
+    """The honesty of what the companion sent, from its own sigmas: an error of 2 sigma is inside the 99 % radius
+    (3.03 sigma), one of 4 sigma outside; only the window's samples count."""
+    from sitl.ardupilot import Track, _track_score
+
+    t = np.arange(0.0, 100.0, 0.1)
+    truth = Track(t, np.zeros((len(t), 3)))
+    east = np.where((t >= 40.0) & (t < 55.0), 2.0, 4.0)  # 2 sigma for the first half of the window, then 4
+    east[t < 40.0] = 10.0  # before the window: not counted
+    est = Track(t, np.column_stack([np.zeros_like(t), east, np.zeros_like(t)]), np.ones_like(t))
+    s = _track_score(truth, est, 40.0, 70.0)
+    assert s.overconfident_share == pytest.approx(0.5, abs=0.02)
+    assert math.isnan(_track_score(truth, Track(t, est.ned_m), 40.0, 70.0).overconfident_share)  # no sigmas
