@@ -167,7 +167,7 @@ def filter_config_from(cfg: Config, base: FilterConfig | None = None) -> FilterC
 
 PX4_IMU_TYPES = ("SCALED_IMU", "RAW_IMU", "HIGHRES_IMU", "SCALED_IMU2", "SCALED_IMU3")  # see Core._imu_preference
 DIRECT = "direct"  # the queue's name for a direct serial sensor's sample (drivers/sources.py)
-NIS_LOG_LEN = 200_000  # NIS values kept per channel (about 2.7 h of 10 Hz GNSS and 20 Hz attitude)
+NIS_LOG_LEN = 36_000  # NIS values kept per channel: the last hour of 10 Hz GNSS (floats only: ~1 MB a channel)
 NIS_DIAG_WINDOW = 100  # the medians of the diagnostics and the stats line: the last 100 per channel (~10 s)
 
 
@@ -229,9 +229,9 @@ class Core:
         self.reset_counter = int(reset_counter_start) % 256
         self.last_state: NavState | None = None
         self.last_nis: float = math.nan
-        # consistency (issue 14): every NIS computed in the filter's normal set, per channel, (sensor µs, NIS);
+        # consistency (issue 14): every NIS computed in the filter's normal set, per channel, newest last;
         # chi-square with the channel's dim degrees of freedom when the noise fits the sensors
-        self.nis_log: dict[str, deque[tuple[int, float]]] = {
+        self.nis_log: dict[str, deque[float]] = {
             ch: deque(maxlen=NIS_LOG_LEN) for ch in ("gnss_vel", "gnss_pos", "attitude")}
         self._gate_cache: dict[int, float] = {}
         for dof in (1, 2, 3):  # scipy's import and first call take a while: not on the estimation path
@@ -830,20 +830,15 @@ class Core:
 
     def _log_nis(self, r: FusionReport) -> None:
         if r.dim > 0 and r.mode is Mode.NORMAL and math.isfinite(r.nis) and r.source in self.nis_log:
-            self.nis_log[r.source].append((r.t_us, r.nis))
+            self.nis_log[r.source].append(r.nis)
 
-    def nis_medians(self, until_us: int | None = None, last: int | None = None) -> dict[str, float]:
-        """Median NIS per channel over the log (those before ``until_us``, or the ``last`` N), NaN if none.
-        Consistent: about the chi-square median of the channel's degrees of freedom (3 dof: 2.37; the
-        velocity with the vertical slot unknown, as from GPS_RAW_INT, ~2 dof: 1.39; attitude 3)."""
+    def nis_medians(self, last: int | None = None) -> dict[str, float]:
+        """Median NIS per channel over the log (or its newest ``last``), NaN if none. Consistent: about the
+        chi-square median of the channel's degrees of freedom (3 dof: 2.37; the velocity with the vertical
+        slot unknown, as from GPS_RAW_INT, ~2 dof: 1.39; attitude 3)."""
         out: dict[str, float] = {}
         for ch, log in self.nis_log.items():
-            if until_us is None and last is not None:  # the 1 Hz diagnostics: the newest only, cheap
-                vals = [v for _, v in itertools.islice(reversed(log), last)]
-            else:
-                vals = [v for t, v in log if until_us is None or t < until_us]
-                if last is not None:
-                    vals = vals[-last:]
+            vals = list(log) if last is None else list(itertools.islice(reversed(log), last))
             out[ch] = float(np.median(vals)) if vals else math.nan
         return out
 
@@ -1317,6 +1312,11 @@ class Core:
             self.emit("autopilot", self.enc.set_message_interval(self.ap_sysid, self.ap_compid, MSG_ID[name], rate))
 
     # -------------------------------------------------------------------- TIMESYNC, params, commands to us
+    def expect_timesync_answer(self, ts1: int) -> None:
+        """Take a TIMESYNC answer echoing ``ts1`` as answering a request of ours (a re-run of a flight record,
+        where the live core's requests are not recorded: sitl.offline.rerun_record)."""
+        self._timesync_sent.append(ts1)
+
     def _on_timesync(self, msg: Any, host_us: int, link: str) -> None:
         if msg.tc1 == 0:
             # a request: answered with our clock as we map it onto the autopilot's (ns), ts1 echoed. PX4 converts

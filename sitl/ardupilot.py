@@ -154,14 +154,21 @@ class Processes:
         defaults = f"{self.binary.parent / 'copter-heli.parm'},{extra}"
         cmd = [str(self.binary), "-w", "--model", "heli", "--speedup", f"{self.speedup:g}", f"-I{self.instance}",
                "--defaults", defaults, "--home", HOME]
-        with (self.work / "arducopter.out").open("wb") as out:
+        with (self.work / self.autopilot_out).open("wb") as out:
             self.ap = subprocess.Popen(cmd, cwd=self.work, stdout=out, stderr=subprocess.STDOUT,
                                        stdin=subprocess.DEVNULL, start_new_session=True)
 
+    # what the companion's link URL, the autopilot's name and its output file are (Px4Processes overrides them)
+    autopilot_name = BIN_NAME
+    autopilot_out = "arducopter.out"
+
+    @property
+    def companion_url(self) -> str:
+        return f"tcp:127.0.0.1:{self.companion_port}"
+
     def start_companion(self, sets: list[str], record_dir: Path) -> None:
         record_dir.mkdir(parents=True, exist_ok=True)
-        cmd = [*entry_point("companion"), "run", "--autopilot", f"tcp:127.0.0.1:{self.companion_port}",
-               "--record-dir", str(record_dir)]
+        cmd = [*entry_point("companion"), "run", "--autopilot", self.companion_url, "--record-dir", str(record_dir)]
         for s in sets:
             cmd += ["--set", s]
         env = dict(os.environ, COMPANION_LOG_FORMAT="json")
@@ -171,7 +178,8 @@ class Processes:
 
     def check_alive(self) -> None:
         if self.ap is not None and self.ap.poll() is not None:
-            raise HarnessError(f"arducopter-heli exited with {self.ap.returncode} (see {self.work}/arducopter.out)")
+            raise HarnessError(f"{self.autopilot_name} exited with {self.ap.returncode} "
+                               f"(see {self.work}/{self.autopilot_out})")
         if self.companion is not None and self.companion.poll() is not None:
             raise HarnessError(f"companion exited with {self.companion.returncode} (see {self.work}/companion.log)")
 
@@ -865,12 +873,7 @@ def run(args: argparse.Namespace) -> int:
         except HarnessError as exc:
             print(f"error: {exc}", file=sys.stderr)
             return 1
-        text = table(res.score)
-        missed = check_limits(res.score, sc.limits)
-        text += "\n" + ("mission limits: all met" if not missed else "mission limits missed: " + "; ".join(missed))
-        if sc.ci_limits != sc.limits:
-            ci = check_limits(res.score, sc.ci_limits)
-            text += "\n" + ("CI limits: all met" if not ci else "CI limits missed: " + "; ".join(ci))
+        text = table(res.score) + "\n" + limits_text(res.score, sc)
         print(text)
         (out / f"{stem}.score.json").write_text(res.score.to_json())
         (out / f"{stem}.table.md").write_text(text + "\n")
@@ -878,11 +881,7 @@ def run(args: argparse.Namespace) -> int:
             with contextlib.suppress(ImportError):
                 print(f"plot: {figure(out / f'{stem}.png', res.score, res.tracks)}")
         print(f"score: {out / f'{stem}.score.json'}")
-        if res.score.starved:
-            print(f"error: not a valid flight, the companion did not keep up with speed-up {args.speedup:g} "
-                  f"({res.score.starved}); fly it with a lower --speedup", file=sys.stderr)
-            rc = 1
-        elif not res.score.completed:
+        if say_if_starved(res.score) or not res.score.completed:
             rc = 1
         scores.append(res.score)
     if args.repeat > 1:
@@ -890,6 +889,24 @@ def run(args: argparse.Namespace) -> int:
         print(text)
         (out / f"{base}-runs.table.md").write_text(text + "\n")
     return rc
+
+
+def limits_text(s: FlightScore, sc: ApScenario) -> str:
+    """The mission's limits (and its CI limits, where they differ) this flight met or missed, for the table."""
+    missed = check_limits(s, sc.limits)
+    text = "mission limits: all met" if not missed else "mission limits missed: " + "; ".join(missed)
+    if sc.ci_limits != sc.limits:
+        ci = check_limits(s, sc.ci_limits)
+        text += "\n" + ("CI limits: all met" if not ci else "CI limits missed: " + "; ".join(ci))
+    return text
+
+
+def say_if_starved(s: FlightScore) -> bool:
+    """On stderr, when the companion did not keep up with the simulator: the flight does not count."""
+    if s.starved:
+        print(f"error: not a valid flight, the companion did not keep up with speed-up {s.speedup:g} "
+              f"({s.starved}); fly it with a lower --speedup", file=sys.stderr)
+    return bool(s.starved)
 
 
 def spread_table(scores: list[FlightScore], lim: Limits) -> str:

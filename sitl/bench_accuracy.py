@@ -222,6 +222,19 @@ def horizontal_errors(est_ne: FloatArray, true_ne: FloatArray) -> dict[str, floa
     return {"rms": float(np.sqrt(np.mean(e**2))), "max": float(e.max()), "final": float(e[-1])}
 
 
+def reference_metrics(flight: Any) -> dict[str, list[dict[str, float]]]:
+    """The references' errors per outage: the last good fix held, and free dead reckoning from the truth."""
+    truth = flight.truth
+    hold, dr = [], []
+    for a, b in flight.outages:
+        sel = (truth.t_us >= a) & (truth.t_us < b)
+        held = reference_hold(flight, a)
+        hold.append(horizontal_errors(np.tile(held, (int(sel.sum()), 1)), truth.pos_ned_m[sel]))
+        _, p_dr, _ = reference_dr(flight, a, b)
+        dr.append(horizontal_errors(p_dr, truth.pos_ned_m[sel]))
+    return {"last-fix hold": hold, "free DR": dr}
+
+
 def run_job(job: tuple[str, int, list[str], bool]) -> dict[str, Any]:
     """One scenario and seed: metrics of every variant and reference (and series for the figures)."""
     name, seed, variants, keep_series = job
@@ -245,15 +258,7 @@ def run_job(job: tuple[str, int, list[str], bool]) -> dict[str, Any]:
         metrics[v] = per
         if keep_series:
             series[v] = (run.t_us, run.pos_ned_m, run.vel_ned_mps, run.outage_mode)
-    hold, dr = [], []
-    for a, b in flight.outages:
-        sel = (truth.t_us >= a) & (truth.t_us < b)
-        held = reference_hold(flight, a)
-        hold.append(horizontal_errors(np.tile(held, (int(sel.sum()), 1)), truth.pos_ned_m[sel]))
-        _, p_dr, _ = reference_dr(flight, a, b)
-        dr.append(horizontal_errors(p_dr, truth.pos_ned_m[sel]))
-    metrics["last-fix hold"] = hold
-    metrics["free DR"] = dr
+    metrics.update(reference_metrics(flight))
     out: dict[str, Any] = {"scenario": sc.name, "seed": seed, "metrics": metrics, "faults": faults,
                            "seconds": time.perf_counter() - t0,
                            "outages_s": [(o.start_s, o.end_s) for o in sc.outages]}
@@ -290,16 +295,7 @@ def run_job_service(job: tuple[str, int, list[str], bool]) -> dict[str, Any]:
                           filter_base=base)
         metrics[v] = [{"rms": o.h_rms_m, "max": o.h_max_m, "final": o.h_end_m} for o in res.score.outages]
         faults[v] = int(res.score.extra.get("core_counters", {}).get("filter_fault", 0))
-    truth = flight.truth
-    hold, dr = [], []
-    for a, b in flight.outages:
-        sel = (truth.t_us >= a) & (truth.t_us < b)
-        held = reference_hold(flight, a)
-        hold.append(horizontal_errors(np.tile(held, (int(sel.sum()), 1)), truth.pos_ned_m[sel]))
-        _, p_dr, _ = reference_dr(flight, a, b)
-        dr.append(horizontal_errors(p_dr, truth.pos_ned_m[sel]))
-    metrics["last-fix hold"] = hold
-    metrics["free DR"] = dr
+    metrics.update(reference_metrics(flight))
     return {"scenario": sc.name, "seed": seed, "metrics": metrics, "faults": faults,
             "seconds": time.perf_counter() - t0, "outages_s": [(o.start_s, o.end_s) for o in sc.outages]}
 

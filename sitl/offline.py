@@ -195,5 +195,5 @@ def _rerun_file(mlog: Any, core: Core, classes: dict[int, Any], sources: dict[in
         if mine:
             continue  # what the companion itself sent
         if kind == "TIMESYNC" and int(m.tc1) != 0:
-            core._timesync_sent.append(int(m.ts1))
+            core.expect_timesync_answer(int(m.ts1))
         core.on_message(m, host_us, "autopilot")

@@ -58,7 +58,6 @@ from typing import Any
 
 import numpy as np
 
-from companion.clitools import entry_point
 from sitl.ap_scenario import ApScenario, Step, list_px4_scenarios, load_px4_scenario
 from sitl.ardupilot import (
     FlightResult,
@@ -69,9 +68,10 @@ from sitl.ardupilot import (
     Track,
     _scratch,
     _toml_value,
-    check_limits,
     companion_timing,
     figure,
+    limits_text,
+    say_if_starved,
     score_tracks,
     table,
 )
@@ -197,6 +197,9 @@ def px4_mode_name(custom_mode: int) -> str:
 class Px4Processes(Processes):
     """PX4 SITL (SIH) and (optionally) the companion, stopped on every exit path (``Processes.stop``)."""
 
+    autopilot_name = "px4"
+    autopilot_out = "px4.out"
+
     def start_autopilot(self) -> None:
         run = self.work / "run"
         run.mkdir(exist_ok=True)
@@ -204,7 +207,7 @@ class Px4Processes(Processes):
                    PX4_SIMULATOR="sihsim", HEADLESS="1", PX4_SIM_SPEED_FACTOR=f"{self.speedup:g}")
         cmd = [str(self.binary), "-d", "-i", str(self.instance), "-w", str(run),
                str(self.binary.parent.parent / "etc")]
-        with (self.work / "px4.out").open("ab") as out:
+        with (self.work / self.autopilot_out).open("ab") as out:
             self.ap = subprocess.Popen(cmd, cwd=run, stdout=out, stderr=subprocess.STDOUT, env=env,
                                        stdin=subprocess.DEVNULL, start_new_session=True)
 
@@ -229,22 +232,9 @@ class Px4Processes(Processes):
             raise HarnessError(f"PX4 shell {command!r} failed ({out.returncode}): {text}")
         return text
 
-    def start_companion(self, sets: list[str], record_dir: Path) -> None:
-        record_dir.mkdir(parents=True, exist_ok=True)
-        cmd = [*entry_point("companion"), "run", "--autopilot",
-               f"udpin:127.0.0.1:{udp_ports(self.instance)['onboard']}", "--record-dir", str(record_dir)]
-        for s in sets:
-            cmd += ["--set", s]
-        env = dict(os.environ, COMPANION_LOG_FORMAT="json")
-        with (self.work / "companion.log").open("wb") as out:
-            self.companion = subprocess.Popen(cmd, cwd=self.work, stdout=out, stderr=subprocess.STDOUT,
-                                              stdin=subprocess.DEVNULL, env=env, start_new_session=True)
-
-    def check_alive(self) -> None:
-        if self.ap is not None and self.ap.poll() is not None:
-            raise HarnessError(f"px4 exited with {self.ap.returncode} (see {self.work}/px4.out)")
-        if self.companion is not None and self.companion.poll() is not None:
-            raise HarnessError(f"companion exited with {self.companion.returncode} (see {self.work}/companion.log)")
+    @property
+    def companion_url(self) -> str:
+        return f"udpin:127.0.0.1:{udp_ports(self.instance)['onboard']}"
 
 
 # ==================================================================== the pilot (a scripted ground station)
@@ -687,11 +677,7 @@ def run(args: argparse.Namespace) -> int:
         print(f"error: {exc}", file=sys.stderr)
         return 1
     text = table(res.score) + "\n" + diagnostics_text(res.diagnostics)
-    missed = check_limits(res.score, sc.limits)
-    text += "\n" + ("mission limits: all met" if not missed else "mission limits missed: " + "; ".join(missed))
-    if sc.ci_limits != sc.limits:
-        ci = check_limits(res.score, sc.ci_limits)
-        text += "\n" + ("CI limits: all met" if not ci else "CI limits missed: " + "; ".join(ci))
+    text += "\n" + limits_text(res.score, sc)
     print(text)
     import json
 
@@ -702,8 +688,6 @@ def run(args: argparse.Namespace) -> int:
         with contextlib.suppress(ImportError):
             print(f"plot: {figure(out / f'{stem}.png', res.score, res.tracks)}")
     print(f"score: {out / f'{stem}.score.json'}")
-    if res.score.starved:
-        print(f"error: not a valid flight, the companion did not keep up with speed-up {args.speedup:g} "
-              f"({res.score.starved}); fly it with a lower --speedup", file=sys.stderr)
+    if say_if_starved(res.score):
         return 1
     return 0 if res.score.completed else 1
