@@ -158,7 +158,11 @@ SCHEMA: tuple[Key, ...] = (
     Key("inputs", "gps_delay_s", float, 0.12, "s",
         "how much older than its time_usec a MAVLink GPS fix is (receiver lag; passed as the fix age): "
         "ArduPilot stamps GPS_RAW_INT with the time it received the fix, and itself takes a u-blox fix as "
-        "0.12 s old (measured on its SITL: 0.12 s); 0 = no correction", 0, 1, param="NAV_GPS_DELAY"),
+        "0.12 s old (measured on its SITL: 0.08 s); with gps_delay_auto the value used until the estimate "
+        "is confident; 0 = no correction", 0, 1, param="NAV_GPS_DELAY"),
+    Key("inputs", "gps_delay_auto", bool, True, "",
+        "estimate the MAVLink GPS lag online from the velocity changes of the fixes against the IMU's "
+        "(estimator.latency; used once confident, within 0-0.3 s; logged as gnss_latency)"),
     Key("inputs", "request_streams", bool, True, "", "ask the autopilot for the streams at start and when they stop"),
     Key("inputs", "imu_timeout_s", float, 0.5, "s", "IMU silence (host time) after which estimates stop",
         0.05, 10, param="NAV_IMU_TOUT"),

@@ -90,6 +90,7 @@ from estimator.filter import FilterConfig, FilterFault, NavFilter
 from estimator.geodesy import Origin, fix_from_geodetic
 from estimator.imu_deltas import DeltaAccumulator
 from estimator.integrity import MonitorLimits, horizontal_sigma
+from estimator.latency import GnssLatencyEstimator
 from estimator.types import (
     AttitudeSample,
     FixType,
@@ -194,6 +195,9 @@ class Core:
         self.ap_heard_host_us: int | None = None
         # time
         self.unix = UnixMapper()
+        # the MAVLink GPS lag, estimated from the fixes' velocity changes against the IMU's (estimator.latency)
+        self.gps_latency = GnssLatencyEstimator(min(0.3, float(cfg["inputs.gps_delay_s"])))
+        self._gps_latency_logged = math.nan
         self.mapper = TimeMapper()
         self._timesync_sent: deque[int] = deque(maxlen=8)
         # inputs
@@ -662,10 +666,34 @@ class Core:
             self.reject("gps_unix_time_unmapped")
             return
         g = decode_gps(msg, t_us)
-        delay_s = float(self.cfg["inputs.gps_delay_s"])
-        self._on_gnss(dataclasses.replace(g, age_s=delay_s) if delay_s > 0 else g, host_us)
+        delay_s = self.gps_delay_s()
+        self._on_gnss(dataclasses.replace(g, age_s=delay_s) if delay_s > 0 else g, host_us, mavlink=True)
 
-    def _on_gnss(self, g: GnssGeodetic, host_us: int) -> None:
+    def gps_delay_s(self) -> float:
+        """The lag given to a MAVLink fix: the online estimate once confident (``inputs.gps_delay_auto``),
+        else ``inputs.gps_delay_s``."""
+        if bool(self.cfg["inputs.gps_delay_auto"]) and self.gps_latency.confident:
+            return self.gps_latency.minimum()[0]
+        return float(self.cfg["inputs.gps_delay_s"])
+
+    def _observe_latency(self, fix: GnssFix) -> None:
+        """A good fix the filter fuses normally: one more velocity change for the lag estimate."""
+        f = self.filter
+        if f is None or not f.initialized or fix.vel_ned_mps is None or not bool(self.cfg["inputs.gps_delay_auto"]):
+            return
+        est = self.gps_latency
+        was = est.confident
+        est.observe(int(fix.t_us), fix.vel_ned_mps, f.cum_dv_at)
+        if not est.confident:
+            return
+        lag_s, contrast = est.minimum()
+        if not was or not abs(lag_s - self._gps_latency_logged) < 0.01:
+            self._gps_latency_logged = lag_s
+            self.log.info("gnss_latency", lag_s=round(float(lag_s), 3),
+                          configured_s=float(self.cfg["inputs.gps_delay_s"]), contrast=round(float(contrast), 2),
+                          fix_pairs=est.used, t_s=round(fix.t_us * 1e-6, 1))
+
+    def _on_gnss(self, g: GnssGeodetic, host_us: int, *, mavlink: bool = False) -> None:
         self.last_geodetic = g
         self.last_fix_host_us = host_us
         zero = g.fix_type >= FixType.FIX_2D and is_zero_fix(g.lat_deg, g.lon_deg, g.alt_m)
@@ -684,6 +712,7 @@ class Core:
             self._transition(tr)
         if failures:
             self._forget_consistency()
+            self.gps_latency.reset_pair()
             if not zero:
                 self._fuse_through_outage(fix)
             return
@@ -694,8 +723,11 @@ class Core:
             self._try_initialize()
             return
         if not d.fuse:
+            self.gps_latency.reset_pair()
             self._fuse_through_outage(fix)
             return
+        if mavlink and self.health is Health.NORMAL:
+            self._observe_latency(fix)
         held_s = 0.0 if self._consistent_since_us is None else (fix.t_us - self._consistent_since_us) * 1e-6
         if self.health is Health.RECOVERING and held_s < RETURN_CONSISTENT_S:
             # while GNSS recovers, nothing of a receiver that does not yet agree with itself (its positions

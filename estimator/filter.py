@@ -909,6 +909,23 @@ class NavFilter:
         out: FloatArray = h[-1][1] - (c0 + w * (c1 - c0))
         return out
 
+    def cum_dv_at(self, times_us: FloatArray) -> FloatArray | None:
+        """The cumulative predicted velocity change (prediction increments only, NED, m/s) at each of
+        ``times_us``, linearly interpolated in the history of filter steps, shape (n, 3); None when a time
+        is outside the history (before its start or after the filter's time). Differences of it are what
+        the strapdown alone says the velocity did between two past times (the GNSS latency estimate,
+        ``estimator.latency``)."""
+        h = self._dv_hist
+        if len(h) < 2:
+            return None
+        t = np.asarray(times_us, dtype=np.float64).reshape(-1)
+        if t.size == 0 or float(t.min()) < h[0][0] or float(t.max()) > h[-1][0]:
+            return None
+        ts = np.fromiter((e[0] for e in h), dtype=np.float64, count=len(h))
+        cs = np.array([e[1] for e in h])
+        out: FloatArray = np.column_stack([np.interp(t, ts, cs[:, k]) for k in range(3)])
+        return out
+
     def _pps_mean(self, res: UpdateResult, sel: list[str]) -> FloatArray:
         """Fig. 9 steps 4.6.1-4.6.4 on the joint [vel, pos] update (interpretation: docs/estimator.md).
 
