@@ -10,6 +10,7 @@ COMMANDS = [
     ("simulate", "sitl.simulate_cli", "simulate a scenario and write truth and sensor streams"),
     ("replay", "sitl.replay", "play the autopilot side of a scenario or real log to the service"),
     ("ardupilot", "sitl.ardupilot", "fly ArduPilot's own TradHeli SITL (real EKF3) through a GNSS event, scored"),
+    ("ap-outages", "sitl.ap_outages", "virtual GNSS outages cut into a kept ArduPilot flight, settings ranked"),
     ("px4", "sitl.px4", "fly PX4's own SIH quadrotor SITL (real EKF2) through a GNSS loss, scored"),
     ("bench speed", "sitl.bench_speed", "filter speed, side by side with FilterPy"),
     ("bench accuracy", "sitl.bench_accuracy", "Table I: variants vs the benchmark [12] over scenarios"),

@@ -112,11 +112,12 @@ def run_offline(inp: ReplayInput, *, cfg: Config | None = None, log: Any = None,
     res = finish(proto, player, faults, mode="offline")
     res.score.extra["core_counters"] = dict(core.counters)
     res.score.extra["nis_median"] = core.nis_medians()
+    res.score.extra["gps_delay_s"] = core.gps_delay_s()  # the MAVLink GPS lag in use at the end (estimated)
     return res
 
 
 def rerun_record(records: Sequence[Path], cfg: Config, emit: Callable[[str, Any], None], *, log: Any = None,
-                 filter_base: Any = None) -> Core:
+                 filter_base: Any = None, transform: Callable[[Any], Any] | None = None) -> Core:
     """Feed a flight record (the service's ``companion-*.tlog`` files, in order) into a new service core,
     as the running service was fed: every MAVLink message it received, at its receive time, and the bytes
     of its direct serial sensors (recorded as SERIAL_CONTROL, companion/recorder.py) through the same
@@ -156,14 +157,15 @@ def rerun_record(records: Sequence[Path], cfg: Config, emit: Callable[[str, Any]
                 offset_us = 0
         mlog = mavutil.mavlink_connection(str(rec), dialect="ardupilotmega")
         try:
-            _rerun_file(mlog, core, classes, sources, own, offset_us, on_sample, quiet, tick)
+            _rerun_file(mlog, core, classes, sources, own, offset_us, on_sample, quiet, tick, transform)
         finally:
             mlog.close()
     return core
 
 
 def _rerun_file(mlog: Any, core: Core, classes: dict[int, Any], sources: dict[int, Any], own: tuple[int, int],
-                offset_us: int, on_sample: Callable[[object], None], quiet: Any, tick: list[int | None]) -> None:
+                offset_us: int, on_sample: Callable[[object], None], quiet: Any, tick: list[int | None],
+                transform: Callable[[Any], Any] | None = None) -> None:
     """One record file of :func:`rerun_record` (its loop; ``tick`` holds the next ticker time across files)."""
     while True:
         m = mlog.recv_msg()
@@ -194,6 +196,10 @@ def _rerun_file(mlog: Any, core: Core, classes: dict[int, Any], sources: dict[in
             continue
         if mine:
             continue  # what the companion itself sent
+        if transform is not None:
+            m = transform(m)
+            if m is None:
+                continue
         if kind == "TIMESYNC" and int(m.tc1) != 0:
             core.expect_timesync_answer(int(m.ts1))
         core.on_message(m, host_us, "autopilot")
