@@ -186,12 +186,12 @@ def outage_table(plan: list[tuple[Path, float]], variants: list[tuple[str, list[
              "(RMS / at the end, m; open loop on the record)",
              "| flight | onset (s) | " + " | ".join(names) + " |",
              "|---|---:|" + "---:|" * len(names)]
-    for (work, t), row in zip(plan, table, strict=True):
-        cells = [f"{s.rms_m:.2f} / {s.end_m:.2f}" for s in row]
+    for (work, t), scores in zip(plan, table, strict=True):
+        cells = [f"{s.rms_m:.2f} / {s.end_m:.2f}" for s in scores]
         lines.append(f"| {work.name} | {t:.1f} | " + " | ".join(cells) + " |")
-    rms = np.array([[s.rms_m for s in row] for row in table])
-    end = np.array([[s.end_m for s in row] for row in table])
-    pre = np.array([[s.pre_rms_m for s in row] for row in table])
+    rms = np.array([[s.rms_m for s in scores] for scores in table])
+    end = np.array([[s.end_m for s in scores] for scores in table])
+    pre = np.array([[s.pre_rms_m for s in scores] for scores in table])
 
     def row(label: str, vals: Any, fmt: str = "{:.2f}") -> str:
         return f"| {label} | | " + " | ".join(fmt.format(v) for v in vals) + " |"
