@@ -28,7 +28,7 @@ from typing import Any
 
 import numpy as np
 
-from sitl.ardupilot import HarnessError, Track, horizontal_error, read_flight_log
+from sitl.ardupilot import RADIUS_99_PER_SIGMA, HarnessError, Track, horizontal_error, read_flight_log
 
 IMU_TIMED = ("HIGHRES_IMU", "RAW_IMU", "SCALED_IMU", "SCALED_IMU2", "SCALED_IMU3")
 
@@ -40,6 +40,9 @@ class OutageScore:
     max_m: float
     end_m: float
     pre_rms_m: float  # the 20 s before the onset (GNSS good): the filter's own accuracy
+    # share of the outage's estimates whose error passed the 99 % radius of the horizontal sigma sent with them
+    # (what the autopilot was told; a huge covariance when the service stopped vouching)
+    overconfident_share: float = math.nan
 
 
 class GnssCut:
@@ -106,18 +109,21 @@ def score_outage(work: Path, sets: list[str], onset_s: float, length_s: float) -
 
     recs, log = _files(work)
     truth = read_flight_log(log)["truth"]
-    out: list[tuple[float, float, float, float]] = []
+    out: list[tuple[float, float, float, float, float]] = []
 
     def emit(dest: str, msg: Any) -> None:
         if msg.get_type() == "VISION_POSITION_ESTIMATE":
-            out.append((msg.usec * 1e-6, msg.x, msg.y, msg.z))
+            c = msg.covariance  # upper triangle of the 6x6 pose covariance: [0] xx, [6] yy
+            sig = math.sqrt(max(0.0, 0.5 * (c[0] + c[6]))) if math.isfinite(c[0]) and math.isfinite(c[6]) \
+                else math.nan  # fmt: skip
+            out.append((msg.usec * 1e-6, msg.x, msg.y, msg.z, sig))
 
     cut = GnssCut(onset_s, onset_s + length_s)
     rerun_record(recs, offline_config(sets=sets), emit, transform=cut)
     if not out or cut.cut == 0:
         return OutageScore(onset_s, math.nan, math.nan, math.nan, math.nan)
     a = np.array(out)
-    track = Track(a[:, 0], a[:, 1:4])
+    track = Track(a[:, 0], a[:, 1:4], a[:, 4])
     err = horizontal_error(truth, track)
     win = (track.t_s >= onset_s) & (track.t_s <= onset_s + length_s)
     pre = (track.t_s >= onset_s - 20.0) & (track.t_s < onset_s)
@@ -125,7 +131,10 @@ def score_outage(work: Path, sets: list[str], onset_s: float, length_s: float) -
         return OutageScore(onset_s, math.nan, math.nan, math.nan, math.nan)
     e = err[win]
     pre_rms = float(np.sqrt(np.mean(err[pre] ** 2))) if pre.any() else math.nan
-    return OutageScore(onset_s, float(np.sqrt(np.mean(e**2))), float(e.max()), float(e[-1]), pre_rms)
+    sig = a[:, 4][win]
+    ok = np.isfinite(sig) & (sig > 0)
+    over = float(np.mean(e[ok] > RADIUS_99_PER_SIGMA * sig[ok])) if ok.any() else math.nan
+    return OutageScore(onset_s, float(np.sqrt(np.mean(e**2))), float(e.max()), float(e[-1]), pre_rms, over)
 
 
 def _job(args: tuple[str, list[str], float, float]) -> OutageScore:
@@ -192,6 +201,7 @@ def outage_table(plan: list[tuple[Path, float]], variants: list[tuple[str, list[
     rms = np.array([[s.rms_m for s in scores] for scores in table])
     end = np.array([[s.end_m for s in scores] for scores in table])
     pre = np.array([[s.pre_rms_m for s in scores] for scores in table])
+    over = np.array([[s.overconfident_share for s in scores] for scores in table])
 
     def row(label: str, vals: Any, fmt: str = "{:.2f}") -> str:
         return f"| {label} | | " + " | ".join(fmt.format(v) for v in vals) + " |"
@@ -203,4 +213,6 @@ def outage_table(plan: list[tuple[Path, float]], variants: list[tuple[str, list[
     lines.append(row("onsets with RMS <= 2 m", (rms <= 2.0).sum(axis=0), "{:d}"))
     lines.append(row("mean RMS / default's", np.nanmean(rms, axis=0) / np.nanmean(rms[:, 0]), "{:.2f}x"))
     lines.append(row("pre-onset RMS (GNSS good)", np.nanmean(pre, axis=0)))
+    lines.append(row("error beyond the sent 99 % radius (mean share)", 100.0 * np.nanmean(over, axis=0), "{:.1f} %"))
+    lines.append(row("onsets where it happened", (over > 0).sum(axis=0), "{:d}"))
     return "\n".join(lines)

@@ -54,9 +54,11 @@ def test_onsets_are_leg_starts_after_a_hover() -> None:
 def test_the_table_ranks_settings_against_the_default() -> None:
     plan = [(Path("a.work"), 10.0), (Path("a.work"), 30.0)]
     variants = [("default", []), ("x=1", ["x=1"])]
-    table = [[OutageScore(10.0, 4.0, 8.0, 8.0, 0.1), OutageScore(10.0, 1.0, 2.0, 2.0, 0.1)],
-             [OutageScore(30.0, 6.0, 9.0, 9.0, 0.1), OutageScore(30.0, 3.0, 5.0, 5.0, 0.1)]]
+    table = [[OutageScore(10.0, 4.0, 8.0, 8.0, 0.1, 0.0), OutageScore(10.0, 1.0, 2.0, 2.0, 0.1, 0.25)],
+             [OutageScore(30.0, 6.0, 9.0, 9.0, 0.1, 0.0), OutageScore(30.0, 3.0, 5.0, 5.0, 0.1, 0.0)]]
     text = outage_table(plan, variants, table, 30.0)
     assert "| mean RMS | | 5.00 | 2.00 |" in text
     assert "| mean RMS / default's | | 1.00x | 0.40x |" in text
     assert "| onsets with RMS <= 2 m | | 0 | 1 |" in text
+    assert "| error beyond the sent 99 % radius (mean share) | | 0.0 % | 12.5 % |" in text
+    assert "| onsets where it happened | | 0 | 1 |" in text
