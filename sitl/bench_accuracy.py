@@ -80,6 +80,10 @@ class FilterRun:
     faults: int = 0
     resets: int = 0
     counters: dict[str, int] = field(default_factory=dict)
+    # consistency (issue 14 point 2): the horizontal position covariance after every IMU sample, and the NIS of
+    # every fused GNSS update per channel outside the outages
+    pos_cov_h: FloatArray | None = None
+    nis: dict[str, list[float]] = field(default_factory=dict)
 
 
 def variant_config(name: str, flight: Any) -> Any:
@@ -134,6 +138,8 @@ def run_filter(flight: Any, cfg: Any) -> FilterRun:
     pos = np.full((n, 3), np.nan)
     vel = np.full((n, 3), np.nan)
     mode = np.zeros(n, dtype=bool)
+    cov_h = np.full((n, 2, 2), np.nan)
+    nis: dict[str, list[float]] = {"gnss_vel": [], "gnss_pos": []}
     last_q: FloatArray | None = None
     last_good = None
     faults = 0
@@ -159,7 +165,9 @@ def run_filter(flight: Any, cfg: Any) -> FilterRun:
                     nf.initialize(t, fix.pos_ned_m - c @ lever, fix.vel_ned_mps, last_q)
                 continue
             try:
-                nf.update_gnss(fix)
+                for rep in nf.update_gnss(fix):
+                    if rep.fused and not flight.in_outage(t) and math.isfinite(rep.nis):
+                        nis.setdefault(rep.source, []).append(float(rep.nis))
             except FilterFault:
                 faults += 1
                 if last_good is not None and last_good.vel_ned_mps is not None and last_q is not None:
@@ -176,8 +184,29 @@ def run_filter(flight: Any, cfg: Any) -> FilterRun:
         x = nf.x
         pos[i] = x[M.POS]
         vel[i] = x[M.VEL]
+        cov_h[i] = nf.P[0:2, 0:2]
         mode[i] = nf.mode is Mode.OUTAGE
-    return FilterRun(t_out, pos, vel, mode, faults=faults, resets=nf.reset_count, counters=nf.counters())
+    return FilterRun(t_out, pos, vel, mode, faults=faults, resets=nf.reset_count, counters=nf.counters(),
+                     pos_cov_h=cov_h, nis=nis)
+
+
+def consistency(run: FilterRun, true_pos_ned_m: FloatArray, sel: npt.NDArray[np.bool_]) -> dict[str, float]:
+    """Median horizontal NEES over ``sel`` (the filter's own 2x2 position covariance against the truth;
+    a consistent filter has the 2-dof chi-square median, 1.39) and the medians of the fused GNSS updates' NIS
+    per channel over the whole flight outside the outages (3-dof: 2.37)."""
+    out = {"nees": math.nan, "nis_vel": math.nan, "nis_pos": math.nan}
+    if run.pos_cov_h is not None and sel.any():
+        e = (run.pos_ned_m[sel] - true_pos_ned_m[sel])[:, :2]
+        c = run.pos_cov_h[sel]
+        ok = np.isfinite(e).all(axis=1) & np.isfinite(c).all(axis=(1, 2))
+        if ok.any():
+            vals = np.einsum("ni,ni->n", e[ok], np.linalg.solve(c[ok], e[ok][..., None])[..., 0])
+            out["nees"] = float(np.median(vals))
+    for key, ch in (("nis_vel", "gnss_vel"), ("nis_pos", "gnss_pos")):
+        v = run.nis.get(ch, [])
+        if v:
+            out[key] = float(np.median(v))
+    return out
 
 
 def reference_hold(flight: Any, start_us: int) -> FloatArray:
@@ -254,7 +283,8 @@ def run_job(job: tuple[str, int, list[str], bool]) -> dict[str, Any]:
         per = []
         for a, b in flight.outages:
             sel = (run.t_us >= a) & (run.t_us < b)
-            per.append(horizontal_errors(run.pos_ned_m[sel], truth.pos_ned_m[sel]))
+            per.append(horizontal_errors(run.pos_ned_m[sel], truth.pos_ned_m[sel])
+                       | consistency(run, truth.pos_ned_m, sel))
         metrics[v] = per
         if keep_series:
             series[v] = (run.t_us, run.pos_ned_m, run.vel_ned_mps, run.outage_mode)
@@ -293,7 +323,11 @@ def run_job_service(job: tuple[str, int, list[str], bool]) -> dict[str, Any]:
         # few early estimates score well (the benchmark on cruise-jam15: 0.88 m over the first 4 s of 15)
         res = run_offline(inp, cfg=offline_config(inp.service_settings(), sets=["safety.stop_action=inflate"]),
                           filter_base=base)
-        metrics[v] = [{"rms": o.h_rms_m, "max": o.h_max_m, "final": o.h_end_m} for o in res.score.outages]
+        nis = res.score.extra.get("nis_median", {})
+        # the NEES here is of the covariance the service *sent* (floors, the safety net's bound), not the filter's
+        metrics[v] = [{"rms": o.h_rms_m, "max": o.h_max_m, "final": o.h_end_m, "nees": o.h_nees_median,
+                       "nis_vel": float(nis.get("gnss_vel", math.nan)), "nis_pos": float(nis.get("gnss_pos", math.nan))}
+                      for o in res.score.outages]
         faults[v] = int(res.score.extra.get("core_counters", {}).get("filter_fault", 0))
     metrics.update(reference_metrics(flight))
     return {"scenario": sc.name, "seed": seed, "metrics": metrics, "faults": faults,
@@ -335,11 +369,16 @@ def aggregate(results: list[dict[str, Any]]) -> dict[str, dict[str, dict[str, tu
         rows: dict[str, dict[str, tuple[float, float]]] = {}
         for row in rs[0]["metrics"]:
             rows[row] = {}
-            for m in ("rms", "max", "final"):
+            for m in ("rms", "max", "final", *CONSISTENCY):
+                if m in CONSISTENCY and any(m not in w for w in rs[0]["metrics"][row]):
+                    continue  # the references have no covariance
                 per_seed = np.array([np.mean([w[m] for w in r["metrics"][row]]) for r in rs])
                 rows[row][m] = (float(np.mean(per_seed)), float(np.std(per_seed)))
         out[sc] = rows
     return out
+
+
+CONSISTENCY = ("nees", "nis_vel", "nis_pos")
 
 
 def _fmt(mean: float, std: float) -> str:
@@ -376,8 +415,9 @@ def markdown(agg: dict[str, dict[str, dict[str, tuple[float, float]]]], n_seeds:
         win = ", ".join(f"{a:g}-{b:g} s" for a, b in outages.get(s, []))
         lines.append(f"### {s}: horizontal position error during the outage ({win}), m, mean ± std over seeds")
         lines.append("")
-        lines.append("| estimator | RMS | max | final | RMS / free DR | RMS / hold |")
-        lines.append("|---|---:|---:|---:|---:|---:|")
+        lines.append("| estimator | RMS | max | final | RMS / free DR | RMS / hold | NEES h (1.39) | NIS vel (2.37) "
+                     "| NIS pos (2.37) |")
+        lines.append("|---|---:|---:|---:|---:|---:|---:|---:|---:|")
         dr = agg[s].get("free DR", {}).get("rms", (math.nan, 0.0))[0]
         hold = agg[s].get("last-fix hold", {}).get("rms", (math.nan, 0.0))[0]
         for row in [*ALL_VARIANTS, *REFERENCES]:
@@ -385,8 +425,14 @@ def markdown(agg: dict[str, dict[str, dict[str, tuple[float, float]]]], n_seeds:
                 continue
             m = agg[s][row]
             rms = m["rms"][0]
+            cons = " | ".join(f"{m[k][0]:.2f}" if k in m and math.isfinite(m[k][0]) else "" for k in CONSISTENCY)
             lines.append(f"| {row} | {_fmt(*m['rms'])} | {_fmt(*m['max'])} | {_fmt(*m['final'])} | "
-                         f"{rms / dr:.2f} | {rms / hold:.2f} |")
+                         f"{rms / dr:.2f} | {rms / hold:.2f} | {cons} |")
+        lines.append("")
+        lines.append("NEES h: median over the outage of the horizontal position error squared against the covariance "
+                     "(bare filter: the filter's own; service path: what the service sent); NIS: medians of the "
+                     "fused GNSS updates outside the outages; in brackets the chi-square medians of a consistent "
+                     "filter. Below: under-confident, above: over-confident.")
         lines.append("")
     return "\n".join(lines)
 

@@ -13,8 +13,10 @@ import pytest
 from estimator.geodesy import fix_from_geodetic
 from estimator.types import FixType
 from sitl.bench_accuracy import (
+    FilterRun,
     acceptance,
     aggregate,
+    consistency,
     horizontal_errors,
     improvement,
     markdown,
@@ -100,6 +102,34 @@ class TestFilterDriver:
         assert run.outage_mode[(run.t_us >= a) & (run.t_us < b)].all()
         assert not run.outage_mode[before].any()
 
+    @pytest.mark.slow
+    def test_the_run_carries_its_consistency(self) -> None:
+        """The driver keeps the filter's horizontal covariance and the fused updates' NIS (issue 14 point 2): on
+        the simulated hover both are finite and the outage NEES is a sane number."""
+        f = _short_flight()
+        run = run_filter(f, variant_config("default", f))
+        a, b = f.outages[0]
+        c = consistency(run, f.truth.pos_ned_m, (run.t_us >= a) & (run.t_us < b))
+        assert len(run.nis["gnss_vel"]) > 100 and len(run.nis["gnss_pos"]) > 100
+        assert all(math.isfinite(v) and v > 0 for v in c.values())
+        assert c["nees"] < 50.0
+
+    def test_nees_catches_a_covariance_told_too_small(self) -> None:
+        """The same errors against a covariance 100x smaller: the median NEES is 100x larger (and a consistent
+        one sits near the 2-dof median)."""
+        rng = np.random.default_rng(3)
+        n = 4000
+        err = rng.normal(0.0, 2.0, (n, 3))
+        cov = np.tile(np.diag([4.0, 4.0]), (n, 1, 1))
+        run = FilterRun(np.arange(n, dtype=np.int64), err, np.zeros((n, 3)), np.zeros(n, dtype=bool),
+                        pos_cov_h=cov, nis={"gnss_vel": [1.0, 2.0, 3.0]})
+        sel = np.ones(n, dtype=bool)
+        honest = consistency(run, np.zeros((n, 3)), sel)
+        assert honest["nees"] == pytest.approx(2.0 * math.log(2.0), rel=0.1)
+        assert honest["nis_vel"] == 2.0 and math.isnan(honest["nis_pos"])
+        told = consistency(dataclasses.replace(run, pos_cov_h=cov / 100.0), np.zeros((n, 3)), sel)
+        assert told["nees"] == pytest.approx(100.0 * honest["nees"], rel=1e-9)
+
     def test_variant_configs(self) -> None:
         """Each Table I variant toggles what its name says, with the scenario's lever arm and latitude."""
         f = _short_flight()
@@ -125,6 +155,15 @@ class TestTable:
                                                          "free DR": m(3.0)}}
             for seed in (0, 1)
         ]
+
+    def test_the_table_prints_the_consistency_columns(self) -> None:
+        rs = self._results()
+        for r in rs:
+            r["metrics"]["default"][0].update({"nees": 1.5, "nis_vel": 0.8, "nis_pos": 3.0})  # type: ignore[index]
+        text = markdown(aggregate(rs), 2, {"s": [(60.0, 75.0)]})
+        assert "| estimator | RMS | max | final | RMS / free DR | RMS / hold | NEES h (1.39) |" in text
+        assert "| 0.33 | 0.05 | 1.50 | 0.80 | 3.00 |" in text
+        assert "| free DR | 3.00 ± 0.00 | 6.00 ± 0.00 | 6.00 ± 0.00 | 1.00 | 0.15 |  |  |  |" in text
 
     def test_aggregate_improvement_and_markdown(self) -> None:
         """Seeds are averaged, the improvement is relative to the benchmark, and the table prints it."""
