@@ -37,8 +37,8 @@ pytestmark = [
 
 
 @pytest.mark.timeout(1500)
-@pytest.mark.parametrize("mission", ["ap-loss30", "ap-jam30", "ap-jam30-verr", "ap-forced-bias30", "ap-glitch15",
-                                     "ap-loss60"])
+@pytest.mark.parametrize("mission", ["ap-loss30", "ap-jam30", "ap-jam30-verr", "ap-bias30", "ap-forced-bias30",
+                                     "ap-glitch15", "ap-loss60"])
 def test_flies_through_gnss_loss_on_ardupilot(mission: str, tmp_path: Path) -> None:
     sc = load_ap_scenario(mission)
     assert BIN is not None
