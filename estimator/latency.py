@@ -112,21 +112,28 @@ class GnssLatencyEstimator:
         self._n_eff = lam * self._n_eff + 2.0 * len(partners)
         self.used += len(partners)
 
+    def _argmin_and_side(self) -> tuple[int, float | None]:
+        """The grid index of the cost minimum, and the lower of the costs ``contrast_s`` either side of it
+        (one side only at the edges of the grid; None if neither is on it)."""
+        c = self._cost
+        i = int(np.argmin(c))
+        k = self.contrast_steps
+        sides = [float(c[j]) for j in (i - k, i + k) if 0 <= j < len(c)]
+        return i, (min(sides) if sides else None)
+
     def minimum(self) -> tuple[float, float]:
         """(lag at the cost minimum, parabolically refined and clamped to [0, max_s]; contrast:
         J(min ± contrast_s) / J(min) - 1, the smaller side, one side only at the edges of the grid)."""
         c = self._cost
-        i = int(np.argmin(c))
+        i, side = self._argmin_and_side()
         tau = float(self.grid_s[i])
         if 0 < i < len(c) - 1:
             lo, mid, hi = c[i - 1], c[i], c[i + 1]
             den = lo - 2.0 * mid + hi
             shift = 0.5 * (lo - hi) / den if den > 0.0 else 0.0
             tau += max(-0.5, min(0.5, shift)) * self.step_s
-        k = self.contrast_steps
-        sides = [c[j] for j in (i - k, i + k) if 0 <= j < len(c)]
         mid = c[i]
-        contrast = (min(sides) / mid - 1.0 if mid > 0.0 else math.inf) if sides else 0.0
+        contrast = (side / mid - 1.0 if mid > 0.0 else math.inf) if side is not None else 0.0
         return min(max(tau, 0.0), self.max_s), float(contrast)
 
     @property
@@ -134,12 +141,10 @@ class GnssLatencyEstimator:
         if self.used < self.min_pairs or self._n_eff <= 0.0:
             return False
         c = self._cost
-        i = int(np.argmin(c))
-        if i == 0 or i == len(c) - 1:
+        i, side = self._argmin_and_side()
+        if i == 0 or i == len(c) - 1 or side is None:
             return False  # at the edge of the grid: the lag is outside what is searched
-        k = self.contrast_steps
-        sides = [c[j] for j in (i - k, i + k) if 0 <= j < len(c)]
-        rise = min(sides) - c[i]
+        rise = side - c[i]
         sigma2 = c[i] / self._n_eff  # per residual component
         return bool(rise >= self.min_rise and rise >= 4.0 * self.z * self.z * sigma2)
 

@@ -28,7 +28,14 @@ from typing import Any
 
 import numpy as np
 
-from sitl.ardupilot import RADIUS_99_PER_SIGMA, HarnessError, Track, horizontal_error, read_flight_log
+from sitl.ardupilot import (
+    RADIUS_99_PER_SIGMA,
+    HarnessError,
+    Track,
+    horizontal_error,
+    read_flight_log,
+    rerun_record,
+)
 
 IMU_TIMED = ("HIGHRES_IMU", "RAW_IMU", "SCALED_IMU", "SCALED_IMU2", "SCALED_IMU3")
 
@@ -105,25 +112,12 @@ def _files(work: Path) -> tuple[list[Path], Path]:
 
 def score_outage(work: Path, sets: list[str], onset_s: float, length_s: float) -> OutageScore:
     """Re-run the record with a GNSS cut at ``onset_s`` for ``length_s`` and score our estimate."""
-    from sitl.offline import offline_config, rerun_record
-
-    recs, log = _files(work)
+    _, log = _files(work)
     truth = read_flight_log(log)["truth"]
-    out: list[tuple[float, float, float, float, float]] = []
-
-    def emit(dest: str, msg: Any) -> None:
-        if msg.get_type() == "VISION_POSITION_ESTIMATE":
-            c = msg.covariance  # upper triangle of the 6x6 pose covariance: [0] xx, [6] yy
-            sig = math.sqrt(max(0.0, 0.5 * (c[0] + c[6]))) if math.isfinite(c[0]) and math.isfinite(c[6]) \
-                else math.nan  # fmt: skip
-            out.append((msg.usec * 1e-6, msg.x, msg.y, msg.z, sig))
-
     cut = GnssCut(onset_s, onset_s + length_s)
-    rerun_record(recs, offline_config(sets=sets), emit, transform=cut)
-    if not out or cut.cut == 0:
+    track = rerun_record(work, sets, transform=cut)
+    if len(track.t_s) == 0 or cut.cut == 0:
         return OutageScore(onset_s, math.nan, math.nan, math.nan, math.nan)
-    a = np.array(out)
-    track = Track(a[:, 0], a[:, 1:4], a[:, 4])
     err = horizontal_error(truth, track)
     win = (track.t_s >= onset_s) & (track.t_s <= onset_s + length_s)
     pre = (track.t_s >= onset_s - 20.0) & (track.t_s < onset_s)
@@ -131,7 +125,8 @@ def score_outage(work: Path, sets: list[str], onset_s: float, length_s: float) -
         return OutageScore(onset_s, math.nan, math.nan, math.nan, math.nan)
     e = err[win]
     pre_rms = float(np.sqrt(np.mean(err[pre] ** 2))) if pre.any() else math.nan
-    sig = a[:, 4][win]
+    assert track.sigma_m is not None
+    sig = track.sigma_m[win]
     ok = np.isfinite(sig) & (sig > 0)
     over = float(np.mean(e[ok] > RADIUS_99_PER_SIGMA * sig[ok])) if ok.any() else math.nan
     return OutageScore(onset_s, float(np.sqrt(np.mean(e**2))), float(e.max()), float(e[-1]), pre_rms, over)

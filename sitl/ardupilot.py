@@ -941,12 +941,14 @@ def spread_table(scores: list[FlightScore], lim: Limits) -> str:
 
 
 # ==================================================================== open-loop re-runs of a flown record
-def rerun_record(work: Path, sets: list[str]) -> Track:
+def rerun_record(work: Path, sets: list[str], transform: Callable[[Any], Any] | None = None) -> Track:
     """Feed the companion's record of a flight (every packet it received, at its receive times) into the
-    service's core with other settings; the estimates it would have sent, on the same clock as the log.
+    service's core with other settings; the estimates it would have sent, on the same clock as the log,
+    with the horizontal per-axis sigma sent with each (what ``RADIUS_99_PER_SIGMA`` takes).
 
     Open loop: the autopilot does not react to the new estimates, so this ranks estimator settings on
     the data of a real closed-loop flight; only a new flight shows what the loop does with them.
+    ``transform``: see :func:`sitl.offline.rerun_record` (``sitl ap-outages`` cuts its outages with it).
     """
     from sitl.offline import offline_config
     from sitl.offline import rerun_record as rerun
@@ -958,10 +960,11 @@ def rerun_record(work: Path, sets: list[str]) -> Track:
 
     def emit(dest: str, msg: Any) -> None:
         if msg.get_type() == "VISION_POSITION_ESTIMATE":
-            c = msg.covariance
-            sig = math.sqrt(max(0.0, (c[0] + c[6] + c[11]) / 3.0)) if math.isfinite(c[0]) else math.nan
+            c = msg.covariance  # upper triangle of the 6x6 pose covariance: [0] xx, [6] yy
+            sig = math.sqrt(max(0.0, 0.5 * (c[0] + c[6]))) if math.isfinite(c[0]) and math.isfinite(c[6]) \
+                else math.nan  # fmt: skip
             out.append((msg.usec * 1e-6, msg.x, msg.y, msg.z, sig))
 
-    rerun(recs, offline_config(sets=sets), emit)
+    rerun(recs, offline_config(sets=sets), emit, transform=transform)
     a = np.array(out) if out else np.zeros((0, 5))
     return Track(a[:, 0], a[:, 1:4], a[:, 4])
