@@ -249,6 +249,12 @@ SCHEMA: tuple[Key, ...] = (
     Key("filter", "init_yaw_sigma_rad", float, 0.35, "rad",
         "1-sigma of the heading the filter starts from (an autopilot's compass heading on the ground can be "
         "10 deg off); 0 = preset (the attitude sigma)", 0, 3.2, param="NAV_INIT_YSIG"),
+    Key("filter", "init_accel_bias_sigma_mps2", float, 0.0, "m/s^2",
+        "1-sigma per axis of the accelerometer bias the filter starts from (a_b and a_w together, split "
+        "equally; not the AS variant's scale); 0 = preset (0.28: EKF3's and EKF2's 0.2 per state). Before "
+        "the vehicle has turned with GNSS, the tilt/bias split is unobservable and this prior decides it: "
+        "smaller only for an IMU whose calibration is known to be that good (docs/estimator.md)",
+        0, 2, param="NAV_INIT_ABSIG"),
     Key("filter", "rate_hz", float, 100.0, "Hz",
         "filter step rate (sensor time): faster IMU input is integrated into delta-angle/delta-velocity "
         "increments with coning and sculling corrections, one filter step per period; input at or below this "

@@ -160,6 +160,12 @@ def filter_config_from(cfg: Config, base: FilterConfig | None = None) -> FilterC
     offset = cfg["filter.attitude_offset"]
     if offset != "preset":
         changes["ahrs_offset"] = offset == "on"
+    acc_sigma = float(cfg["filter.init_accel_bias_sigma_mps2"])
+    if acc_sigma > 0.0:  # the combined a_b + a_w start sigma, split equally (the AS variant's a_w is a scale)
+        each = acc_sigma / math.sqrt(2.0) if fc.awnb and not fc.accel_scale else acc_sigma
+        changes["init_acc_bias_sigma_mps2"] = each
+        if fc.awnb and not fc.accel_scale:
+            changes["init_awnb_sigma"] = each
     drift = cfg["filter.gyro_drift"]
     if drift != "preset":
         changes["gyro_drift"] = drift == "on"

@@ -124,3 +124,54 @@ class TestGyroDrift:
         f.config = f.config.replace(gyro_drift=False, ahrs_offset=True)
         assert f.x.shape == (22,)
         np.testing.assert_array_equal(f.x[:19], x19)
+
+
+class TestAccelBiasPrior:
+    """``filter.init_accel_bias_sigma_mps2``: the start sigma of a_b + a_w. Before the vehicle turns with GNSS
+    the tilt / accelerometer-bias split is unobservable and this prior decides it (docs/estimator.md)."""
+
+    @staticmethod
+    def _combined_sigma(f: NavFilter) -> np.ndarray:
+        P = f.P
+        from estimator import model as M
+
+        Pb = P[M.ACC_B, M.ACC_B] + P[M.ACC_W, M.ACC_W] + P[M.ACC_B, M.ACC_W] + P[M.ACC_W, M.ACC_B]
+        return np.sqrt(np.diag(Pb))  # type: ignore[no-any-return]
+
+    def test_key_sets_the_combined_start_sigma(self) -> None:
+        from companion.config import build_config
+        from companion.service import filter_config_from
+
+        preset = filter_config_from(build_config())
+        fc = filter_config_from(build_config(overrides={"filter.init_accel_bias_sigma_mps2": 0.05}))
+        assert fc.init_acc_bias_sigma_mps2 == fc.init_awnb_sigma < preset.init_acc_bias_sigma_mps2
+        f = NavFilter(fc)
+        f.initialize(0, np.zeros(3), np.zeros(3), _level())
+        np.testing.assert_allclose(self._combined_sigma(f), 0.05, rtol=1e-6)
+        # the AS variant's a_w is a dimensionless scale: only a_b takes the key
+        as_base = FilterConfig().replace(accel_scale=True)
+        fa = filter_config_from(build_config(overrides={"filter.init_accel_bias_sigma_mps2": 0.05}), base=as_base)
+        assert fa.init_acc_bias_sigma_mps2 == 0.05 and fa.init_awnb_sigma == as_base.init_awnb_sigma
+
+    @staticmethod
+    def _tilt_error_after_levelling_deg(acc_sigma: float) -> float:
+        """A static vehicle whose filter starts 0.5 deg off in roll, with a true bias of zero: GNSS says the
+        velocity is zero, so the filter sees g * 0.5 deg of horizontal specific force it must explain, by
+        tilt or by an accelerometer bias, in the ratio of their start variances."""
+        each = acc_sigma / math.sqrt(2.0)
+        f = NavFilter(_cfg(init_acc_bias_sigma_mps2=each, init_awnb_sigma=each, init_att_sigma_rad=math.radians(2)))
+        r = math.radians(0.5)
+        f.initialize(0, np.zeros(3), np.zeros(3), np.array([math.cos(r / 2), math.sin(r / 2), 0.0, 0.0]))
+        for k in range(1, 3001):
+            t = k * DT_US
+            f.predict(ImuSample(t, np.array([0.0, 0.0, -G]), np.zeros(3)))
+            if k % 10 == 0:
+                f.update_gnss(_fix(t, np.zeros(3), np.zeros(3)))
+        q = f.state().q_ned_from_body_wxyz
+        return math.degrees(2.0 * math.hypot(q[1], q[2]))
+
+    def test_a_tight_prior_puts_the_unobservable_split_in_the_tilt(self) -> None:
+        loose = self._tilt_error_after_levelling_deg(0.28)
+        tight = self._tilt_error_after_levelling_deg(0.03)
+        print(f"roll error after 30 s static: {loose:.3f} deg (prior 0.28 m/s^2), {tight:.3f} deg (0.03)")
+        assert tight < 0.1 < loose < 0.5
