@@ -52,6 +52,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("logs", nargs="*", type=Path, help="logs to run (default: every .bin and .tlog in the data)")
     parser.add_argument("--durations", nargs="+", type=float, default=[15.0, 60.0], help="outage lengths (s)")
     parser.add_argument("--seed", type=int, default=0, help="seed of the jamming ramp noise")
+    parser.add_argument("--variant", action="append", default=[], metavar="K=V[,K=V...]",
+                        help="the product again with these service --set keys, in its own columns; repeatable")
 
 
 @dataclass
@@ -75,15 +77,23 @@ class _Gravity:
     g_ned_mps2: FloatArray
 
 
+PX4_VOUCH = {"safety.px4_outage": "vouch"}  # see run_one
+
+
 def _horizontal(inp: Any, t_us: np.ndarray, pos: FloatArray, window: tuple[int, int]) -> dict[str, float]:
+    """RMS / max / final horizontal error over the window, and ``covered``: the share of the window between
+    the first and the last scored estimate (a track that stops early is not scored as if it had flown it)."""
     sel = (t_us >= window[0]) & (t_us < window[1]) & np.all(np.isfinite(pos), axis=1)
     if not np.any(sel):
-        return {"rms": math.nan, "max": math.nan, "final": math.nan}
+        return {"rms": math.nan, "max": math.nan, "final": math.nan, "covered": 0.0}
     from sitl.bench_accuracy import horizontal_errors
 
     ref = inp.reference.pos_at(t_us[sel])
     ok = np.all(np.isfinite(ref), axis=1)  # estimates outside the reference's span are not scored
-    return horizontal_errors(pos[sel][ok], ref[ok])
+    out = horizontal_errors(pos[sel][ok], ref[ok])
+    ts = t_us[sel][ok]
+    out["covered"] = float((ts[-1] - window[0]) / (window[1] - window[0])) if ts.size else 0.0
+    return out
 
 
 def _free_dr(inp: Any, window: tuple[int, int]) -> tuple[np.ndarray, FloatArray]:
@@ -110,20 +120,28 @@ def _free_dr(inp: Any, window: tuple[int, int]) -> tuple[np.ndarray, FloatArray]
     return t, pos
 
 
-def run_one(path: Path, window_s: tuple[float, float], seed: int) -> dict[str, Any]:
+def run_one(path: Path, window_s: tuple[float, float], seed: int,
+            variants: list[list[str]] | None = None) -> dict[str, Any]:
     from estimator.filter import FilterConfig
     from estimator.geodesy import gravity_mps2
     from sitl.bench_accuracy import run_filter
-    from sitl.offline import run_offline
+    from sitl.offline import offline_config, run_offline
     from sitl.replay_source import from_log, reference_from_gnss
 
     inp = from_log(path, [window_s], seed=seed)
     w = inp.outages[0]
     out: dict[str, Any] = {"log": path.stem, "start_s": window_s[0], "duration_s": window_s[1]}
     t0 = time.perf_counter()
-    res = run_offline(inp)
-    out["default"] = _horizontal(inp, res.estimates.t_us, res.estimates.pos_ned_m, w)
-    out["default_resets"] = res.score.reset_counter_changes
+    # the navigator's estimate through the whole cut: on a PX4 log the default stops vouching (sends nothing)
+    # at the outage start, a closed-loop safety policy (docs/autopilot-setup.md) that left a bench row scoring
+    # the first few estimates only (0.0 m on aquaquad); so the product is run with PX4_VOUCH
+    base = {**inp.service_settings(), **PX4_VOUCH}
+    for i, sets in enumerate([[], *(variants or [])]):
+        name = "default" if i == 0 else f"variant{i - 1}"
+        rv = run_offline(inp, cfg=offline_config(base, sets=sets))
+        out[name] = _horizontal(inp, rv.estimates.t_us, rv.estimates.pos_ned_m, w)
+        out[f"{name}_resets"] = rv.score.reset_counter_changes
+        out[f"{name}_nis_vel"] = rv.score.extra["nis_median"].get("gnss_vel", math.nan)
     origin = inp.origin
     assert origin is not None  # from_log always sets one
     g = gravity_mps2(origin.lat_rad, origin.alt_m)
@@ -145,7 +163,9 @@ def run_one(path: Path, window_s: tuple[float, float], seed: int) -> dict[str, A
 
 
 def _cell(d: dict[str, float]) -> str:
-    return " / ".join("-" if not math.isfinite(d[k]) else f"{d[k]:.1f}" for k in ("rms", "max", "final"))
+    text = " / ".join("-" if not math.isfinite(d[k]) else f"{d[k]:.1f}" for k in ("rms", "max", "final"))
+    covered = d.get("covered", 1.0)
+    return text if covered >= 0.95 else f"{text} (only {100 * covered:.0f} % of the cut)"
 
 
 def run(args: argparse.Namespace) -> int:
@@ -153,6 +173,7 @@ def run(args: argparse.Namespace) -> int:
     if not logs:
         print(f"sitl bench logs: no logs found under {DATA}", file=sys.stderr)
         return 2
+    variants = [[x.strip() for x in v.split(",") if x.strip()] for v in args.variant]
     rows = []
     for path in logs:
         placements = PLACEMENTS.get(path.stem)
@@ -163,17 +184,26 @@ def run(args: argparse.Namespace) -> int:
             if not any(abs(dur - d) < 1e-9 for d in args.durations):
                 continue
             try:
-                row = run_one(path, (start, dur), args.seed)
+                row = run_one(path, (start, dur), args.seed, variants)
             except Exception as exc:  # one bad log must not hide the others' figures
                 print(f"sitl bench logs: {path.name} {start:.0f}:{dur:.0f}: {exc}", file=sys.stderr)
                 continue
             rows.append(row)
             print(f"  {path.name} {start:.0f}+{dur:.0f} s done in {row['seconds']:.1f} s", file=sys.stderr, flush=True)
-    print("Horizontal error during the cut window, RMS / max / final (m); reference = held-back real GNSS")
+    print("Horizontal error during the cut window, RMS / max / final (m); reference = held-back real GNSS; "
+          "product = the service core offline, with safety.px4_outage = vouch (scored through the whole cut)")
     print()
-    print("| log | format | outage | default (product) | benchmark [12] | free DR | default resets |")
-    print("|---|---|---|---|---|---|---|")
+    names = ["default"] + [f"variant{i}" for i in range(len(variants))]
+    for i, v in enumerate(args.variant):
+        print(f"variant{i}: {v}")
+    extra = "".join(f" {n} |" for n in names[1:])
+    print("| log | format | outage | default (product) | benchmark [12] | free DR | resets (product) |"
+          f" velocity NIS median (product; ~1.4 consistent) |{extra}")
+    print("|---|---|---|---|---|---|---|---|" + "---|" * len(variants))
     for r in rows:
+        resets = " / ".join(str(r[f"{n}_resets"]) for n in names)
+        nis = " / ".join("-" if not math.isfinite(r[f"{n}_nis_vel"]) else f"{r[f'{n}_nis_vel']:.2f}" for n in names)
+        cells = "".join(f" {_cell(r[n])} |" for n in names[1:])
         print(f"| {r['log']} | {r['format']} | {r['start_s']:.0f}+{r['duration_s']:.0f} s | {_cell(r['default'])} "
-              f"| {_cell(r['benchmark [12]'])} | {_cell(r['free DR'])} | {r['default_resets']} |")
+              f"| {_cell(r['benchmark [12]'])} | {_cell(r['free DR'])} | {resets} | {nis} |{cells}")
     return 0
