@@ -255,6 +255,12 @@ SCHEMA: tuple[Key, ...] = (
         "the vehicle has turned with GNSS, the tilt/bias split is unobservable and this prior decides it: "
         "smaller only for an IMU whose calibration is known to be that good (docs/estimator.md)",
         0, 2, param="NAV_INIT_ABSIG"),
+    Key("filter", "adaptive_noise", bool, False, "",
+        "fit the accelerometer noise to the sensor in flight: its white-noise variance scaled up from the "
+        "configured density (the floor) until the GNSS velocity NIS is consistent, from trusted fixes only, "
+        "frozen in an outage (estimator.adaptive; logged as acc_noise_adapted; docs/estimator.md)"),
+    Key("filter", "adaptive_noise_max", float, 20.0, "",
+        "largest factor adaptive_noise may put on the accelerometer noise density", 1, 100, param="NAV_ANSE_MAX"),
     Key("filter", "rate_hz", float, 100.0, "Hz",
         "filter step rate (sensor time): faster IMU input is integrated into delta-angle/delta-velocity "
         "increments with coning and sculling corrections, one filter step per period; input at or below this "

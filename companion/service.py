@@ -86,6 +86,7 @@ from companion.params import ParamServer, ParamValue
 from companion.recorder import SERIAL_DEVICE
 from companion.safety import SafetyConfig, SafetyNet
 from companion.timebase import TimeMapper, UnixMapper
+from estimator.adaptive import AccelNoiseAdapter, NoiseAdapterConfig
 from estimator.filter import FilterConfig, FilterFault, NavFilter
 from estimator.geodesy import Origin, fix_from_geodetic
 from estimator.imu_deltas import DeltaAccumulator
@@ -204,6 +205,9 @@ class Core:
         # the MAVLink GPS lag, estimated from the fixes' velocity changes against the IMU's (estimator.latency)
         self.gps_latency = GnssLatencyEstimator(min(0.3, float(cfg["inputs.gps_delay_s"])))
         self._gps_latency_logged = math.nan
+        # the accelerometer noise fitted to the GNSS velocity innovations (estimator.adaptive; filter.adaptive_noise)
+        self.acc_noise = AccelNoiseAdapter(NoiseAdapterConfig(scale_max=float(cfg["filter.adaptive_noise_max"]) ** 2))
+        self._acc_noise_logged = 1.0
         self.mapper = TimeMapper()
         self._timesync_sent: deque[int] = deque(maxlen=8)
         # inputs
@@ -699,6 +703,26 @@ class Core:
                           configured_s=float(self.cfg["inputs.gps_delay_s"]), contrast=round(float(contrast), 2),
                           fix_pairs=est.used, t_s=round(fix.t_us * 1e-6, 1))
 
+    def _observe_noise(self, reports: list[FusionReport]) -> None:
+        """A trusted fix's horizontal velocity innovation, fused or gated (a refused good fix is the evidence
+        that the filter claims too much): one more sample for the accelerometer noise scale."""
+        f = self.filter
+        if f is None or not bool(self.cfg["filter.adaptive_noise"]):
+            return
+        r = reports[0]
+        if r.source != "gnss_vel" or r.dim < 2 or r.mode is not Mode.NORMAL:
+            return
+        scale = self.acc_noise.observe(r.innovation[:2], r.innovation_cov[:2, :2])
+        if scale != f.acc_noise_scale:
+            f.set_acc_noise_scale(scale)
+        factor = self.acc_noise.density_factor
+        if abs(math.log(factor / self._acc_noise_logged)) > math.log(1.25):
+            self._acc_noise_logged = factor
+            self.log.info("acc_noise_adapted", density_factor=round(factor, 2),
+                          density_mps2_rthz=round(factor * self.fcfg.acc_noise_density, 4),
+                          mean_nis_ratio=round(self.acc_noise.mean_ratio, 2), fixes=self.acc_noise.used,
+                          t_s=round(r.t_us * 1e-6, 1))
+
     def _on_gnss(self, g: GnssGeodetic, host_us: int, *, mavlink: bool = False) -> None:
         self.last_geodetic = g
         self.last_fix_host_us = host_us
@@ -762,6 +786,8 @@ class Core:
             return
         if all(r.reason == "stale" for r in reports) and fix.t_us > f.t_us:
             return  # the fix is ahead of the filter (the IMU is late or stopped): not the GNSS's fault
+        if self.health is Health.NORMAL:
+            self._observe_noise(reports)
         passed, detail = self._gate_outcome(reports)
         believable, why = False, ""
         if (not passed and self.health is Health.RECOVERING and ffix.pos_ned_m is not None
@@ -952,6 +978,8 @@ class Core:
         if abs(att.t_us - t) > 1_000_000 or abs(fix.t_us - t) > 1_000_000:
             return  # attitude or fix too old to start from
         f = NavFilter(self.fcfg)
+        if bool(self.cfg["filter.adaptive_noise"]):
+            f.set_acc_noise_scale(self.acc_noise.scale)  # a property of the sensor: kept over restarts
         rot = rot_ned_from_body(att.q_ned_from_body_wxyz)
         lever = np.array([self.cfg["frames.lever_arm_x_m"], self.cfg["frames.lever_arm_y_m"],
                           self.cfg["frames.lever_arm_z_m"]], dtype=float)
@@ -1290,6 +1318,8 @@ class Core:
                            "att_offset_deg": [round(math.degrees(float(v)), 3) for v in st.att_offset_body_rad]}
                 nis = {f"nis_median_{ch}": round(v, 2) for ch, v in self.nis_medians(last=NIS_DIAG_WINDOW).items()
                        if math.isfinite(v)}
+                if bool(self.cfg["filter.adaptive_noise"]):
+                    est["acc_noise_factor"] = round(self.acc_noise.density_factor, 2)
                 self.log.info("stats", estimates=self.estimates_sent, health=self.health.value,
                               reset_counter=self.reset_counter, **est, **nis, **dict(self.counters))
             self._next_stats_us = host_us + 10_000_000

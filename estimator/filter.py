@@ -250,6 +250,7 @@ class NavFilter:
         self._gd: slice | None = None
         self._q_dt = -1.0
         self._offset_phi = 1.0
+        self._acc_noise_scale = 1.0  # on acc_noise_density**2 (estimator.adaptive; set_acc_noise_scale)
         self.config = config if config is not None else FilterConfig()  # derived tables: the setter
         n = self._n
         self._x = np.zeros(n)
@@ -492,6 +493,22 @@ class NavFilter:
         self._dop_mode = Mode.NORMAL
 
     # ------------------------------------------------------------------ time update
+    @property
+    def acc_noise_scale(self) -> float:
+        """The factor on the accelerometer white-noise variance ``acc_noise_density**2`` (1 = as configured)."""
+        return self._acc_noise_scale
+
+    def set_acc_noise_scale(self, scale: float) -> None:
+        """Scale the accelerometer white-noise variance (not in the paper: the adaptive noise of
+        ``estimator.adaptive``, which the service feeds from the GNSS velocity innovations). At least 1: the
+        configured density is the floor. Takes effect at the next predict; state and covariance untouched."""
+        s = float(scale)
+        if not (math.isfinite(s) and s >= 1.0):
+            raise ValueError(f"acc noise scale must be finite and >= 1, got {scale!r}")
+        if s != self._acc_noise_scale:
+            self._acc_noise_scale = s
+            self._q_dt = -1.0  # noise tables rebuilt at the next predict
+
     def _reject_imu(self, reason: str) -> None:
         self.rejected_imu += 1
         self.last_rejection = f"imu: {reason}"
@@ -499,7 +516,7 @@ class NavFilter:
     def _noise_tables(self, dt: float) -> None:
         """Q (additive form) and Qn (augmented form) parts that depend only on dt; cached."""
         cfg = self.config
-        qa, qg = cfg.acc_noise_density**2, cfg.gyro_noise_density**2
+        qa, qg = self._acc_noise_scale * cfg.acc_noise_density**2, cfg.gyro_noise_density**2
         n = self._n
         Q = np.zeros((n, n))
         i3 = np.eye(3)
