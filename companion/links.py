@@ -25,6 +25,8 @@ from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any, cast
 
+from companion.clock import host_now_us
+
 OnData = Callable[[bytes, int], None]
 
 
@@ -143,10 +145,6 @@ def parse_device(text: str, *, url: str, default_baud: int, forms: str) -> tuple
         raise LinkError(f"{url!r}: baud rate {baud} out of range; expected DEVICE[:BAUD] with BAUD in "
                         f"{MIN_BAUD}..{MAX_BAUD}")
     return dev, baud
-
-
-def host_now_us() -> int:
-    return time.monotonic_ns() // 1000
 
 
 class _Datagram(asyncio.DatagramProtocol):

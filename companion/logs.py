@@ -37,3 +37,13 @@ def setup_logging(level: str = "info", fmt: str = "auto", stream: TextIO | None 
         cache_logger_on_first_use=False,
     )
     return structlog.get_logger("companion")
+
+
+class QuietLog:
+    """A structlog-shaped logger that drops everything (offline batch runs, fuzzing and tests need no log lines)."""
+
+    def __getattr__(self, _name: str) -> Any:
+        return lambda *a, **k: None
+
+    def bind(self, **_kw: Any) -> QuietLog:
+        return self

@@ -272,17 +272,13 @@ def _make_target(name: str) -> Any:
     return _mavlink_target()
 
 
-class _QuietLog:
-    def __getattr__(self, _name: str) -> Any:
-        return lambda *a, **k: None
-
-
 def _mavlink_target() -> Any:
     import atheris
 
     with atheris.instrument_imports(include=["companion"]):
         from companion import mavio
         from companion.config import build_config
+        from companion.logs import QuietLog
         from companion.service import Core
     from pymavlink.dialects.v20 import ardupilotmega as mav2
 
@@ -298,7 +294,7 @@ def _mavlink_target() -> Any:
                 bad.append(f"non-finite {kind}: {vals}")
         msg.pack(core.enc.mav)  # every message the core emits must encode
 
-    core = Core(build_config(), _QuietLog(), emit)
+    core = Core(build_config(), QuietLog(), emit)
     ap = mav2.MAVLink(None, srcSystem=1, srcComponent=1)
     host = [1_000_000]
     # the core has heard an autopilot and knows its origin, so position inputs reach the filter

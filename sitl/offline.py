@@ -18,6 +18,7 @@ from pathlib import Path
 from typing import Any
 
 from companion.config import Config, build_config
+from companion.logs import QuietLog
 from companion.service import Core
 from sitl.replay import Player, ReplayResult, ScriptedAutopilot, _mav, finish
 from sitl.replay_source import ReplayInput
@@ -38,14 +39,7 @@ class _Pipe:
         return False
 
 
-class _QuietLog:
-    """A structlog-shaped logger that drops everything (offline batch runs need no log lines)."""
 
-    def __getattr__(self, _name: str) -> Any:
-        return lambda *a, **k: None
-
-    def bind(self, **_kw: Any) -> _QuietLog:
-        return self
 
 
 def offline_config(overrides: dict[str, Any] | None = None, sets: Iterable[str] = ()) -> Config:
@@ -75,7 +69,7 @@ def run_offline(inp: ReplayInput, *, cfg: Config | None = None, log: Any = None,
         if dest in ("all", "autopilot"):
             to_autopilot.queue.append(core.enc.pack(msg))
 
-    core = Core(cfg, log or _QuietLog(), emit, filter_base=filter_base)
+    core = Core(cfg, log or QuietLog(), emit, filter_base=filter_base)
     service_parser = _mav()
     service_parser.srcSystem = 0
 
@@ -135,7 +129,7 @@ def rerun_record(records: Sequence[Path], cfg: Config, emit: Callable[[str, Any]
     from companion.drivers.sources import MtiSource, NmeaSource, NovatelSource, SensorSource
     from companion.recorder import SERIAL_DEVICE, clock_sidecar
 
-    quiet = log or _QuietLog()
+    quiet = log or QuietLog()
     core = Core(cfg, quiet, emit, filter_base=filter_base)
     classes: dict[int, type[SensorSource]] = {SERIAL_DEVICE["mti"]: MtiSource, SERIAL_DEVICE["novatel"]: NovatelSource,
                                               SERIAL_DEVICE["nmea"]: NmeaSource}

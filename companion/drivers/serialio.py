@@ -26,7 +26,7 @@ import os
 from collections.abc import Callable, Coroutine
 from typing import Any
 
-from companion.drivers.timing import host_now_us
+from companion.clock import host_now_us
 
 OnData = Callable[[bytes, int], None]
 

@@ -42,13 +42,6 @@ DEFAULT_DRIFT_PPM = 200.0
 DEFAULT_RESYNC_S = 0.5
 
 
-def host_now_us() -> int:
-    """The host monotonic clock in microseconds (the time base of every direct-sensor sample)."""
-    import time
-
-    return time.monotonic_ns() // 1000
-
-
 class Unwrapper:
     """Unwraps a counter that wraps at ``modulus`` into a monotonic integer."""
 

@@ -25,6 +25,7 @@ from pymavlink.dialects.v20 import ardupilotmega as mav2
 
 from companion import mavio
 from companion.config import build_config
+from companion.logs import QuietLog
 from companion.service import Core, Service
 from sitl.fuzz import MAV_KINDS, InputBytes, mav_decoders, mav_message
 
@@ -33,17 +34,12 @@ ESTIMATES = ("VISION_POSITION_ESTIMATE", "VISION_SPEED_ESTIMATE", "ODOMETRY")
 G = 9.80665
 
 
-class _QuietLog:
-    def __getattr__(self, _name: str) -> Any:
-        return lambda *a, **k: None
-
-
 class Rig:
     """A running core and what it emits (deep-copied per example)."""
 
     def __init__(self) -> None:
         self.out: list[Any] = []
-        self.core = Core(build_config(), _QuietLog(), self.emit)
+        self.core = Core(build_config(), QuietLog(), self.emit)
         self.ap = mav2.MAVLink(None, srcSystem=1, srcComponent=1)
         self.rx = mav2.MAVLink(None, srcSystem=0, srcComponent=0)
         self.rx.robust_parsing = True
@@ -173,7 +169,7 @@ class TestRecovery:
         """Through the service's receive path: each datagram is garbage + a valid frame, some with a
         truncated frame at the end; every valid frame reaches the core's queue, in order."""
         svc = Service(build_config(overrides={"link.autopilot": "udpin:127.0.0.1:0", "recorder.enabled": False}),
-                      _QuietLog())
+                      QuietLog())
         rx = svc._make_rx("autopilot")
         ap = mav2.MAVLink(None, srcSystem=1, srcComponent=1)
         want = []

@@ -345,10 +345,11 @@ class TestResetCounterAcrossStarts:
 def test_imu_message_by_autopilot(autopilot: int, chosen: str) -> None:
     """PX4's HIGHRES_IMU is corrected by EKF2's biases (which our estimate shapes): on PX4 the raw SCALED_IMU is
     taken and requested; on ArduPilot HIGHRES_IMU (its calibrated IMU, not EKF3-corrected)."""
-    from sitl.offline import _QuietLog, offline_config
+    from companion.logs import QuietLog
+    from sitl.offline import offline_config
 
     sent: list[Any] = []
-    core = Core(offline_config(), _QuietLog(), lambda dest, m: sent.append(m))
+    core = Core(offline_config(), QuietLog(), lambda dest, m: sent.append(m))
     mav = mav2.MAVLink(None, srcSystem=1, srcComponent=1)
 
     def deliver(m: Any, host_us: int) -> None:
