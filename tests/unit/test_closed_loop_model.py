@@ -136,7 +136,7 @@ class TestAccelBiasPrior:
         from estimator import model as M
 
         Pb = P[M.ACC_B, M.ACC_B] + P[M.ACC_W, M.ACC_W] + P[M.ACC_B, M.ACC_W] + P[M.ACC_W, M.ACC_B]
-        return np.sqrt(np.diag(Pb))  # type: ignore[no-any-return]
+        return np.sqrt(np.diag(Pb))
 
     def test_key_sets_the_combined_start_sigma(self) -> None:
         from companion.config import build_config
