@@ -207,6 +207,48 @@ class SafetyNet:
         return dataclasses.replace(st, pos_cov_ned_m2=pos, vel_cov_ned_m2ps2=vel)
 
 
+# the heading range flown with GNSS good that makes the tilt / accelerometer-bias split observable: below it
+# the dead reckoning is uncalibrated (docs/operations.md, "Before you need the dead reckoning: fly a turn")
+DR_TURN_DEG = 45.0
+
+
+class HeadingSpan:
+    """The range of headings the vehicle has flown through while GNSS was good, since the filter started.
+
+    Until the vehicle turns, a tilt error and a horizontal accelerometer bias look the same to the filter;
+    a turn during an outage then exposes the mix (5.5-6.6 m RMS over a 30 s loss on ArduPilot's firmware
+    after one straight transit, 0.7-1.1 m after three 90 degree turns: docs/accuracy.md). Pure: fed headings."""
+
+    __slots__ = ("_hi", "_last", "_lo", "_unwrapped")
+
+    def __init__(self) -> None:
+        self.reset()
+
+    def reset(self) -> None:
+        self._last: float | None = None
+        self._unwrapped = 0.0
+        self._lo = self._hi = 0.0
+
+    def update(self, yaw_rad: float) -> None:
+        if not math.isfinite(yaw_rad):
+            return
+        if self._last is None:
+            self._unwrapped = self._lo = self._hi = 0.0
+        else:
+            step = (yaw_rad - self._last + math.pi) % (2.0 * math.pi) - math.pi
+            self._unwrapped += step
+            self._lo, self._hi = min(self._lo, self._unwrapped), max(self._hi, self._unwrapped)
+        self._last = yaw_rad
+
+    @property
+    def span_deg(self) -> float:
+        return math.degrees(self._hi - self._lo)
+
+    @property
+    def calibrated(self) -> bool:
+        return self.span_deg >= DR_TURN_DEG
+
+
 def _raise_h(cov: FloatArray, sigma: float) -> FloatArray:
     """The covariance with its horizontal block raised so that trace(block) = sigma^2 (never lowered)."""
     c: FloatArray = 0.5 * (np.asarray(cov, dtype=float) + np.asarray(cov, dtype=float).T)

@@ -84,7 +84,7 @@ from companion.mavio import (
 from companion.outage import Health, OutageConfig, OutageDetector, Transition, is_zero_fix, quality_failures
 from companion.params import ParamServer, ParamValue
 from companion.recorder import SERIAL_DEVICE
-from companion.safety import SafetyConfig, SafetyNet
+from companion.safety import DR_TURN_DEG, HeadingSpan, SafetyConfig, SafetyNet
 from companion.timebase import TimeMapper, UnixMapper
 from estimator.adaptive import AccelNoiseAdapter, NoiseAdapterConfig
 from estimator.filter import FilterConfig, FilterFault, NavFilter
@@ -208,6 +208,8 @@ class Core:
         # the accelerometer noise fitted to the GNSS velocity innovations (estimator.adaptive; filter.adaptive_noise)
         self.acc_noise = AccelNoiseAdapter(NoiseAdapterConfig(scale_max=float(cfg["filter.adaptive_noise_max"]) ** 2))
         self._acc_noise_logged = 1.0
+        # the headings flown with GNSS good since the filter started: is the dead reckoning calibrated?
+        self.heading_span = HeadingSpan()
         self.mapper = TimeMapper()
         self._timesync_sent: deque[int] = deque(maxlen=8)
         # inputs
@@ -994,6 +996,7 @@ class Core:
             return
         had_filter = self.last_state is not None
         self.filter = f
+        self.heading_span.reset()  # a new filter has learned nothing yet (a _reset_filter keeps the biases)
         self._next_emit_us = t
         self._grace_until_us = t + int(self.cfg["outage.init_grace_s"] * 1e6)
         if had_filter:
@@ -1081,6 +1084,11 @@ class Core:
                 self._safety_start(f)
             self._switch_back_due_us = None
             self.text("warning", f"Nav: GNSS outage: {tr.reason}")
+            if f is not None and not self.heading_span.calibrated:
+                # said, not acted on: the sigma sent is honest either way (the growth bound)
+                self.text("warning", "Nav: no turn on GNSS yet: DR uncalibrated")
+                self.log.warning("dr_uncalibrated", heading_span_deg=round(self.heading_span.span_deg, 1),
+                                 needed_deg=DR_TURN_DEG, t_us=tr.t_us)
             if self.ekf_switching:
                 self._ekf_source(int(self.cfg["ekf_source.outage_set"]), "GNSS outage")
         elif tr.new is Health.RECOVERING:
@@ -1251,6 +1259,9 @@ class Core:
         self._last_emit_pos = st.pos_ned_m.copy()
         self._last_emit_tv = (st.t_us, st.vel_ned_mps.copy())
         self.last_state = st
+        if self.health is Health.NORMAL:
+            q = st.q_ned_from_body_wxyz
+            self.heading_span.update(math.atan2(2.0 * (q[0] * q[3] + q[1] * q[2]), 1.0 - 2.0 * (q[2] ** 2 + q[3] ** 2)))
         out = Outputs(
             vision_position=bool(self.cfg["output.vision_position"]),
             vision_speed=bool(self.cfg["output.vision_speed"]),
@@ -1320,6 +1331,7 @@ class Core:
                        if math.isfinite(v)}
                 if bool(self.cfg["filter.adaptive_noise"]):
                     est["acc_noise_factor"] = round(self.acc_noise.density_factor, 2)
+                est["heading_span_deg"] = round(self.heading_span.span_deg, 1)
                 self.log.info("stats", estimates=self.estimates_sent, health=self.health.value,
                               reset_counter=self.reset_counter, **est, **nis, **dict(self.counters))
             self._next_stats_us = host_us + 10_000_000

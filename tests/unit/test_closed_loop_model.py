@@ -7,6 +7,7 @@ from __future__ import annotations
 import math
 
 import numpy as np
+import pytest
 
 from estimator.filter import FilterConfig, NavFilter
 from estimator.types import FixType, GnssFix, ImuSample
@@ -175,3 +176,38 @@ class TestAccelBiasPrior:
         tight = self._tilt_error_after_levelling_deg(0.03)
         print(f"roll error after 30 s static: {loose:.3f} deg (prior 0.28 m/s^2), {tight:.3f} deg (0.03)")
         assert tight < 0.1 < loose < 0.5
+
+
+class TestHeadingSpan:
+    """companion.safety.HeadingSpan: has the vehicle turned with GNSS good (the split observable)?"""
+
+    def test_span_unwraps_through_north_and_counts_the_range(self) -> None:
+        from companion.safety import DR_TURN_DEG, HeadingSpan
+
+        h = HeadingSpan()
+        for deg in (350, 355, 0, 5, 10, 2, 358):  # through north: 20 deg of range, not 360
+            h.update(math.radians(deg))
+        assert h.span_deg == pytest.approx(20.0)
+        assert not h.calibrated
+        for deg in range(10, 91, 10):
+            h.update(math.radians(deg))
+        assert h.span_deg == pytest.approx(100.0) and h.span_deg >= DR_TURN_DEG and h.calibrated
+        h.update(math.nan)  # ignored
+        assert h.span_deg == pytest.approx(100.0)
+        h.reset()
+        h.update(1.0)
+        assert h.span_deg == 0.0 and not h.calibrated
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("scenario, uncalibrated", [("hover-jam15", True), ("figure8-jam60", False)])
+def test_outage_says_when_no_turn_was_flown(scenario: str, uncalibrated: bool) -> None:
+    """The pilot is told at the outage onset that the dead reckoning has not seen a turn (hover: it has
+    not; the figure-eight turns twice before its outage)."""
+    from sitl.offline import run_offline
+    from sitl.replay_source import from_scenario
+
+    res = run_offline(from_scenario(scenario, seed=1))
+    texts = [str(r.msg.text) for r in res.received if r.msg.get_type() == "STATUSTEXT"]
+    assert any("GNSS outage" in t for t in texts), texts
+    assert any("DR uncalibrated" in t for t in texts) is uncalibrated, texts
