@@ -22,7 +22,9 @@ one closes it (``window = "end"``)::
     goto_ned_m = [40.0, 40.0, -15.0]
     for_s = 30.0
 
-Unknown keys are errors (a typo must not silently change the mission).
+Unknown keys are errors (a typo must not silently change the mission). ``yaw_deg`` (ArduPilot only) sends
+the position target with a heading to hold, degrees from north in the local frame (a yaw in a hover:
+``ap-loss30-yaw``); without it ArduPilot chooses (WP_YAW_BEHAVIOR: it faces the way it flies).
 
 The PX4 harness (``sitl px4``, missions in ``sitl/scenarios/px4``) reads the same format
 (``load_px4_scenario``) with one more step key, ``inject = "gps off"`` / ``"gps ok"`` (MAV_CMD_INJECT_FAILURE:
@@ -59,6 +61,9 @@ class Step:
     window: str = ""  # "", "start" or "end"
     note: str = ""
     inject: tuple[int, int] | None = None  # PX4 only: (FAILURE_UNIT, FAILURE_TYPE) of MAV_CMD_INJECT_FAILURE
+    # ArduPilot only: the heading to hold at goto_ned_m (deg from north, the local NED frame); None = the
+    # autopilot's own choice (WP_YAW_BEHAVIOR: it faces the way it flies)
+    yaw_deg: float | None = None
 
 
 @dataclass(frozen=True)
@@ -174,6 +179,8 @@ def parse_ap_scenario(data: dict[str, Any], source: str = "<mission>", autopilot
     step_keys = {"set", "goto_ned_m", "for_s", "until", "hold_s", "window", "note"}
     if autopilot == "px4":
         step_keys.add("inject")
+    else:
+        step_keys.add("yaw_deg")
     _keys(data, {"name", "description", "takeoff_alt_m", "params", "companion", "steps", "limits", "ci",
                  "sim_timeout_s"}, source)
     steps: list[Step] = []
@@ -196,10 +203,13 @@ def parse_ap_scenario(data: dict[str, Any], source: str = "<mission>", autopilot
         if window not in ("", "start", "end"):
             raise ApScenarioError(f"{where}.window: expected \"start\" or \"end\", got {window!r}")
         inject = _inject(raw["inject"], f"{where}.inject") if "inject" in raw else None
+        yaw = _num(raw["yaw_deg"], f"{where}.yaw_deg") if "yaw_deg" in raw else None
+        if yaw is not None and goto is None:
+            raise ApScenarioError(f"{where}: yaw_deg needs goto_ned_m (the position to hold while turning)")
         steps.append(Step(set_params=_params(raw.get("set", {}), f"{where}.set", label), goto_ned_m=goto,
                           for_s=_num(raw.get("for_s", 0.0), f"{where}.for_s"), until_arrived=bool(until),
                           hold_s=_num(raw.get("hold_s", 0.0), f"{where}.hold_s"), window=window,
-                          note=str(raw.get("note", "")), inject=inject))
+                          note=str(raw.get("note", "")), inject=inject, yaw_deg=yaw))
     windows = [s.window for s in steps if s.window]
     if windows != ["start", "end"]:
         raise ApScenarioError(f"{source}: exactly one step with window = \"start\" and a later one with "

@@ -199,6 +199,10 @@ class Processes:
 
 # ==================================================================== the pilot (a scripted ground station)
 class Pilot:
+    # the heading of the last position target (None: the autopilot's own); a class default, so that a subclass
+    # with its own __init__ (sitl.px4.Px4Pilot) has it too
+    last_yaw_deg: float | None = None
+
     def __init__(self, port: int, live: Live, procs: Processes, timeout_wall_s: float) -> None:
         from pymavlink import mavutil
 
@@ -302,9 +306,13 @@ class Pilot:
     def set_param(self, name: str, value: float) -> None:
         self.mav.param_set_send(1, 1, name.encode(), float(value), 9)
 
-    def goto(self, ned: tuple[float, float, float]) -> None:
-        self.mav.set_position_target_local_ned_send(int(self.t_s * 1000), 1, 1, 1, 0b110111111000,
-                                                    ned[0], ned[1], ned[2], 0, 0, 0, 0, 0, 0, 0, 0)
+    def goto(self, ned: tuple[float, float, float], yaw_deg: float | None = None) -> None:
+        # type_mask: position only (velocity, acceleration and yaw rate ignored), and the yaw too unless given
+        self.last_yaw_deg = yaw_deg  # resent with the position while a step holds it
+        mask = 0b110111111000 if yaw_deg is None else 0b100111111000
+        yaw = 0.0 if yaw_deg is None else math.radians(yaw_deg)
+        self.mav.set_position_target_local_ned_send(int(self.t_s * 1000), 1, 1, 1, mask,
+                                                    ned[0], ned[1], ned[2], 0, 0, 0, 0, 0, 0, yaw, 0)
 
     def wait_sim(self, dt_s: float) -> None:
         end = self.t_s + dt_s
@@ -385,14 +393,15 @@ class Pilot:
             self.live.add(self.t_s, "note", step.note)
         if step.goto_ned_m is not None:
             goto = step.goto_ned_m
-            self.goto(goto)
-            self.live.add(self.t_s, "goto", f"N {goto[0]:g} E {goto[1]:g} D {goto[2]:g}")
+            self.goto(goto, step.yaw_deg)
+            yaw_text = "" if step.yaw_deg is None else f" yaw {step.yaw_deg:g}"
+            self.live.add(self.t_s, "goto", f"N {goto[0]:g} E {goto[1]:g} D {goto[2]:g}{yaw_text}")
         if step.until_arrived:
             target = np.array(goto)
 
             def arrived() -> bool:
                 if self.t_s % 2.0 < 0.06:
-                    self.goto(goto)  # type: ignore[arg-type]
+                    self.goto(goto, step.yaw_deg)  # type: ignore[arg-type]
                 return self.pos_ned_m is not None and float(np.linalg.norm(self.pos_ned_m - target)) < 1.5
 
             self.wait_until(arrived, 120, f"arrival at step {i}")
@@ -401,7 +410,7 @@ class Pilot:
             self.pump()
             self._status()
             if goto is not None and self.t_s % 2.0 < 0.06:
-                self.goto(goto)  # GUIDED keeps the last target; resent in case one was lost
+                self.goto(goto, self.last_yaw_deg)  # GUIDED keeps the last target; resent in case one was lost
         return goto
 
 

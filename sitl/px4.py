@@ -355,9 +355,10 @@ class Px4Pilot(Pilot):
             self.mav.param_request_read_send(self.sysid, 1, name.encode(), -1)
         return False
 
-    def goto(self, ned: tuple[float, float, float]) -> None:
-        """MAV_CMD_DO_REPOSITION to the lat/lon of a point of EKF2's local frame (Hold mode flies there)."""
-        assert self.origin is not None
+    def goto(self, ned: tuple[float, float, float], yaw_deg: float | None = None) -> None:
+        """MAV_CMD_DO_REPOSITION to the lat/lon of a point of EKF2's local frame (Hold mode flies there). No
+        heading: a PX4 mission has no ``yaw_deg`` (the parser refuses it), so ``yaw_deg`` is always None."""
+        assert self.origin is not None and yaw_deg is None
         if self.live.failsafe_t_s is not None:
             return  # the harness does not take the vehicle back from PX4's failsafe (a pilot's decision)
         lat, lon = latlon_from_ne_px4(self.origin, ned[0], ned[1])

@@ -42,10 +42,19 @@ def test_shipped_missions_parse() -> None:
     ({"steps": [{"until": "arrived"}, *STEPS[1:]]}, "needs goto_ned_m"),
     ({"steps": [{"set": {"sim_gps1_enable": 0}, "window": "start"}, STEPS[2]]}, "not an ArduPilot parameter"),
     ({"steps": STEPS, "limits": {"rms": 2}}, "unknown key"),
+    ({"steps": [{"yaw_deg": 90.0, "hold_s": 5.0}, *STEPS]}, "yaw_deg needs goto_ned_m"),
+    ({"steps": [{"goto_ned_m": [0, 0, -10], "yaw_deg": "east"}, *STEPS]}, "yaw_deg"),
 ])
 def test_a_typo_is_an_error(bad: dict[str, Any], message: str) -> None:
     with pytest.raises(ApScenarioError, match=message):
         parse_ap_scenario(bad)
+
+
+def test_a_heading_step_parses_on_ardupilot_only() -> None:
+    sc = load_ap_scenario("ap-loss30-yaw")
+    assert [st.yaw_deg for st in sc.steps if st.yaw_deg is not None] == [90.0, 0.0]
+    with pytest.raises(ApScenarioError, match="unknown key"):
+        parse_ap_scenario({"steps": [{"goto_ned_m": [0, 0, -10], "yaw_deg": 90.0}, *STEPS]}, autopilot="px4")
 
 
 def test_local_frame_is_ardupilots_flat_earth() -> None:
