@@ -1079,12 +1079,13 @@ class Core:
             self.text("notice", f"Nav: {tr.reason}")
             return
         if tr.new is Health.OUTAGE:
+            new_episode = not self.safety.active  # a jammer flips OUTAGE <-> RECOVERING several times a second
             if f is not None:
                 f.force_outage(True)
                 self._safety_start(f)
             self._switch_back_due_us = None
             self.text("warning", f"Nav: GNSS outage: {tr.reason}")
-            if f is not None and not self.heading_span.calibrated:
+            if f is not None and new_episode and not self.heading_span.calibrated:
                 # said, not acted on: the sigma sent is honest either way (the growth bound)
                 self.text("warning", "Nav: no turn on GNSS yet: DR uncalibrated")
                 self.log.warning("dr_uncalibrated", heading_span_deg=round(self.heading_span.span_deg, 1),

@@ -210,4 +210,5 @@ def test_outage_says_when_no_turn_was_flown(scenario: str, uncalibrated: bool) -
     res = run_offline(from_scenario(scenario, seed=1))
     texts = [str(r.msg.text) for r in res.received if r.msg.get_type() == "STATUSTEXT"]
     assert any("GNSS outage" in t for t in texts), texts
-    assert any("DR uncalibrated" in t for t in texts) is uncalibrated, texts
+    said = sum("DR uncalibrated" in t for t in texts)
+    assert said == (1 if uncalibrated else 0), texts  # once per outage episode, not at every flip of a jam
