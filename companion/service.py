@@ -92,6 +92,7 @@ from estimator.geodesy import Origin, fix_from_geodetic
 from estimator.imu_deltas import DeltaAccumulator
 from estimator.integrity import MonitorLimits, horizontal_sigma
 from estimator.latency import GnssLatencyEstimator
+from estimator.quaternion import euler_zyx_from_quat
 from estimator.types import (
     AttitudeSample,
     FixType,
@@ -163,9 +164,10 @@ def filter_config_from(cfg: Config, base: FilterConfig | None = None) -> FilterC
         changes["ahrs_offset"] = offset == "on"
     acc_sigma = float(cfg["filter.init_accel_bias_sigma_mps2"])
     if acc_sigma > 0.0:  # the combined a_b + a_w start sigma, split equally (the AS variant's a_w is a scale)
-        each = acc_sigma / math.sqrt(2.0) if fc.awnb and not fc.accel_scale else acc_sigma
+        additive_aw = fc.awnb and not fc.accel_scale
+        each = acc_sigma / math.sqrt(2.0) if additive_aw else acc_sigma
         changes["init_acc_bias_sigma_mps2"] = each
-        if fc.awnb and not fc.accel_scale:
+        if additive_aw:
             changes["init_awnb_sigma"] = each
     drift = cfg["filter.gyro_drift"]
     if drift != "preset":
@@ -1261,8 +1263,7 @@ class Core:
         self._last_emit_tv = (st.t_us, st.vel_ned_mps.copy())
         self.last_state = st
         if self.health is Health.NORMAL:
-            q = st.q_ned_from_body_wxyz
-            self.heading_span.update(math.atan2(2.0 * (q[0] * q[3] + q[1] * q[2]), 1.0 - 2.0 * (q[2] ** 2 + q[3] ** 2)))
+            self.heading_span.update(float(euler_zyx_from_quat(st.q_ned_from_body_wxyz)[2]))
         out = Outputs(
             vision_position=bool(self.cfg["output.vision_position"]),
             vision_speed=bool(self.cfg["output.vision_speed"]),

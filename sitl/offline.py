@@ -39,9 +39,6 @@ class _Pipe:
         return False
 
 
-
-
-
 def offline_config(overrides: dict[str, Any] | None = None, sets: Iterable[str] = ()) -> Config:
     """The service's default configuration with the recorder off (nothing to record offline), then
     ``overrides`` (e.g. a source's lever arm), then ``--set section.key=value`` texts, which win."""
