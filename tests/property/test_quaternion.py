@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 import numpy as np
-from hypothesis import given, settings
+from hypothesis import example, given, settings
 from hypothesis import strategies as st
 from hypothesis.extra.numpy import arrays
 from scipy.spatial.transform import Rotation
@@ -113,6 +113,7 @@ def test_attitude_residual_is_rotation_vector(q: np.ndarray, r: np.ndarray) -> N
 
 @settings(max_examples=100, deadline=None)
 @given(unit_quat, arrays(np.float64, (3,), elements=st.floats(0.01, 1.0)))
+@example(np.array([0.5**0.5, 0.0, 0.5**0.5, 0.0]), np.array([0.01171875, 0.99414062, 0.8125]))  # pitch 90 deg
 def test_small_angle_covariance_mapping(q: np.ndarray, sd: np.ndarray) -> None:
     """A body rotation-vector covariance mapped into quaternion form (dq = ½Ξ dθ) maps back exactly."""
     cov = np.diag(sd**2)
@@ -121,7 +122,10 @@ def test_small_angle_covariance_mapping(q: np.ndarray, sd: np.ndarray) -> None:
     np.testing.assert_allclose(Q.rotvec_cov_from_quat_cov(q, p_qq), cov, atol=1e-12)
     ec = Q.euler_cov_from_rotvec_cov(q, cov)
     np.testing.assert_allclose(ec, ec.T, atol=1e-12)
-    assert np.linalg.eigvalsh(ec).min() > -1e-12
+    # positive semi-definite to rounding: relative to its largest eigenvalue, which near pitch +-90 deg
+    # (E's tan(pitch) terms) reaches 1e12 (hypothesis found q = (0.707, 0, 0.707, 0): -1.9e-9 against 1.3e12)
+    eig = np.linalg.eigvalsh(ec)
+    assert eig.min() > -1e-12 * max(1.0, eig.max())
 
 
 @settings(max_examples=50, deadline=None)
