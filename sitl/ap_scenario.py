@@ -76,6 +76,8 @@ class Limits:
     return_jump_m: float | None = None
     max_m: float | None = None
     failsafe_before_error_m: float | None = None
+    # with failsafe: the largest error the EKF may report as a good horizontal position before it fails safe
+    healthy_max_error_m: float = 50.0
     # a failsafe after the window (at the GNSS return) is reported, not counted: an open problem ([ci] only)
     failsafe_after_window_ok: bool = False
     # a failsafe, and the EKF without a good position, anywhere are reported, not counted ([ci] only: for a
@@ -158,7 +160,7 @@ def _limits(lim: Any, where: str) -> Limits:
         raise ApScenarioError(f"{where}: expected a table")
     lim = {k: v for k, v in lim.items() if k != "note"}
     _keys(lim, {"failsafe", "rms_m", "end_from_waypoint_m", "return_jump_m", "max_m", "failsafe_before_error_m",
-                "failsafe_after_window_ok", "pre_window_rms_m", "failsafe_ok"}, where)
+                "healthy_max_error_m", "failsafe_after_window_ok", "pre_window_rms_m", "failsafe_ok"}, where)
     flags = ("failsafe", "failsafe_after_window_ok", "failsafe_ok")
     return Limits(failsafe=bool(lim.get("failsafe", False)),
                   failsafe_after_window_ok=bool(lim.get("failsafe_after_window_ok", False)),

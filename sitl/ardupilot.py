@@ -633,8 +633,9 @@ def check_limits(s: FlightScore, lim: Limits) -> list[str]:
             bad.append("the autopilot did not fail safe")
         elif lim.failsafe_before_error_m is not None and not s.ekf3_error_at_failsafe_m <= lim.failsafe_before_error_m:
             bad.append(f"failsafe at {s.ekf3_error_at_failsafe_m:.1f} m of error > {lim.failsafe_before_error_m:g} m")
-        if not s.healthy_max_error_m < 50.0:
-            bad.append(f"{s.ekf_name} reported a good position at {s.healthy_max_error_m:.1f} m of error")
+        if not s.healthy_max_error_m < lim.healthy_max_error_m:
+            bad.append(f"{s.ekf_name} reported a good position at {s.healthy_max_error_m:.1f} m of error "
+                       f"(>= {lim.healthy_max_error_m:g} m)")
         return bad
     if s.failsafe_t_s is not None and not lim.failsafe_ok and not (lim.failsafe_after_window_ok
                                                                    and s.failsafe_t_s > s.window_s[1]):

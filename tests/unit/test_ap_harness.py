@@ -92,6 +92,10 @@ def test_limits() -> None:
     assert check_limits(_score(failsafe_t_s=12.0, ekf3_error_at_failsafe_m=8.0), fs) == []
     assert any("good position" in m for m in check_limits(_score(failsafe_t_s=12.0, ekf3_error_at_failsafe_m=8.0,
                                                       healthy_max_error_m=60.0), fs))
+    wide = Limits(failsafe=True, failsafe_before_error_m=60.0, healthy_max_error_m=70.0)  # a mission's own ceiling
+    assert check_limits(_score(failsafe_t_s=12.0, ekf3_error_at_failsafe_m=52.6, healthy_max_error_m=60.0), wide) == []
+    assert any("good position at 75.0 m" in m for m in check_limits(
+        _score(failsafe_t_s=12.0, ekf3_error_at_failsafe_m=52.6, healthy_max_error_m=75.0), wide))
 
 
 def test_a_starved_companion_is_not_a_valid_flight(tmp_path: Path) -> None:
