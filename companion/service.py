@@ -258,6 +258,7 @@ class Core:
         self._grace_until_us: int | None = None
         self._last_emit_pos: np.ndarray | None = None
         self._speed_held = False  # VISION_SPEED_ESTIMATE held back (output.speed_max_sigma_mps)
+        self._held_beside_gnss = False  # a PX4's estimates held while GNSS is healthy (output.px4_beside_gnss)
         self._last_emit_tv: tuple[int, np.ndarray] = (0, np.zeros(3))
         self.estimates_sent = 0
         # health and source sets
@@ -1249,6 +1250,12 @@ class Core:
             self.last_state = st  # diagnostics go on; the autopilot is told nothing
             self._last_emit_pos = None
             return
+        if self.health is Health.NORMAL:
+            self.heading_span.update(float(euler_zyx_from_quat(st.q_ned_from_body_wxyz)[2]))
+        if self._px4_held_beside_gnss():
+            self.last_state = st
+            self._last_emit_pos = None
+            return
         if self._last_emit_pos is not None:
             # a jump is the part of the step the velocity does not explain (a plane at 20 m/s moves 0.7 m
             # between two 30 Hz estimates without any jump)
@@ -1262,8 +1269,6 @@ class Core:
         self._last_emit_pos = st.pos_ned_m.copy()
         self._last_emit_tv = (st.t_us, st.vel_ned_mps.copy())
         self.last_state = st
-        if self.health is Health.NORMAL:
-            self.heading_span.update(float(euler_zyx_from_quat(st.q_ned_from_body_wxyz)[2]))
         out = Outputs(
             vision_position=bool(self.cfg["output.vision_position"]),
             vision_speed=bool(self.cfg["output.vision_speed"]),
@@ -1290,6 +1295,24 @@ class Core:
         for m in self.enc.estimate(sent, self.reset_counter, out, quality):
             self.emit("autopilot", m)
         self.estimates_sent += 1
+
+    def _px4_held_beside_gnss(self) -> bool:
+        """On a PX4 with healthy GNSS, send nothing (``output.px4_beside_gnss`` false). EKF2 fuses external
+        vision beside GNSS only relative to it: a position-bias estimator learns the difference between our
+        estimate and EKF2's own position and EKF2 fuses ours less that bias (PX4's ev_pos_control.cpp), so
+        EKF2's own transients come back to it. Flown: EKF2 0.39-1.55 m RMS fusing us beside GNSS against
+        0.14-0.24 m alone (docs/accuracy.md). Once GNSS is lost, EKF2 starts fusing ours directly, reset
+        onto it."""
+        held = (self.ap_kind == "px4" and self.health is Health.NORMAL
+                and not bool(self.cfg["output.px4_beside_gnss"]))
+        if held != self._held_beside_gnss:
+            self._held_beside_gnss = held
+            self.log.info("px4_estimates_held" if held else "px4_estimates_resumed",
+                          reason="GNSS healthy: EKF2 fuses external vision only relative to GNSS" if held
+                          else f"health {self.health.name}")
+        if held:
+            self.counters["px4_held_beside_gnss"] += 1
+        return held
 
     # -------------------------------------------------------------------- periodic (host time)
     def tick(self, host_us: int) -> None:

@@ -378,3 +378,25 @@ def test_imu_message_by_autopilot(autopilot: int, chosen: str) -> None:
     px4 = autopilot == mav2.MAV_AUTOPILOT_PX4
     assert core.safety.cfg.stop_on_sent_sigma is px4  # EKF2 does not act on our sigma
     assert core.safety.cfg.stop_at_outage_start is px4  # safety.px4_outage = "stop" by default
+
+
+@pytest.mark.parametrize("beside_gnss", [False, True])
+def test_px4_gets_estimates_only_once_gnss_is_lost(beside_gnss: bool) -> None:
+    """On a PX4, EKF2 fuses external vision beside GNSS only relative to it (its EV position-bias estimator fed
+    EKF2's own transients back: 0.4-1.6 m RMS against 0.14-0.24 m alone), so by default nothing is sent while
+    GNSS is healthy and estimates start with the outage (here with safety.px4_outage = "vouch"; the default
+    "stop" then stops at once). output.px4_beside_gnss = true sends throughout, as on ArduPilot."""
+    outage = (T0_US + 6_000_000, T0_US + 20_000_000)
+    b = Bench(sets=["safety.px4_outage=vouch", f"output.px4_beside_gnss={str(beside_gnss).lower()}"],
+              peer=Peer(flight=Flight(outage_us=outage), autopilot=mav2.MAV_AUTOPILOT_PX4))
+    b.run(12.0)
+    assert b.core.ap_kind == "px4" and b.core.filter is not None and b.core.filter.initialized
+    stamps = [m.usec for m in b.vpe()]
+    assert stamps, "nothing sent, even in the outage"
+    before = [t for t in stamps if t < outage[0]]
+    if beside_gnss:
+        assert len(before) > 50 and b.core.counters["px4_held_beside_gnss"] == 0
+    else:
+        assert before == [] and b.core.counters["px4_held_beside_gnss"] > 50
+        assert min(stamps) < outage[0] + 2_000_000  # from the outage's detection on
+        assert len(stamps) > 60  # and on through it (30 Hz, 6 s)
