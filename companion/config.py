@@ -315,7 +315,7 @@ SCHEMA: tuple[Key, ...] = (
     Key("output", "px4_beside_gnss", bool, False, "",
         "on a PX4, also send while GNSS is healthy (EKF2 then fuses our estimate only relative to GNSS, through "
         "a position-bias estimator that fed EKF2's own transients back: 0.39-1.55 m RMS against 0.14-0.24 m "
-        "alone, docs/accuracy.md); false: estimates start when GNSS is lost"),
+        "alone, docs/accuracy.md); false: estimates only during a GNSS outage"),
     Key("output", "odometry", bool, False, "",
         "send ODOMETRY (ArduPilot: LOCAL_FRD/BODY_FRD; PX4: LOCAL_NED/BODY_FRD)"),
     Key("output", "attitude_sigma_floor_rad", float, 0.01, "rad",

@@ -1297,18 +1297,19 @@ class Core:
         self.estimates_sent += 1
 
     def _px4_held_beside_gnss(self) -> bool:
-        """On a PX4 with healthy GNSS, send nothing (``output.px4_beside_gnss`` false). EKF2 fuses external
+        """On a PX4, send nothing outside a GNSS outage (``output.px4_beside_gnss`` false; from the
+        GNSS's return on, too: EKF2 takes it back on its own checks). EKF2 fuses external
         vision beside GNSS only relative to it: a position-bias estimator learns the difference between our
         estimate and EKF2's own position and EKF2 fuses ours less that bias (PX4's ev_pos_control.cpp), so
         EKF2's own transients come back to it. Flown: EKF2 0.39-1.55 m RMS fusing us beside GNSS against
         0.14-0.24 m alone (docs/accuracy.md). Once GNSS is lost, EKF2 starts fusing ours directly, reset
-        onto it."""
-        held = (self.ap_kind == "px4" and self.health is Health.NORMAL
+        onto it (flown: px4-loss30, docs/accuracy.md)."""
+        held = (self.ap_kind == "px4" and self.health is not Health.OUTAGE
                 and not bool(self.cfg["output.px4_beside_gnss"]))
         if held != self._held_beside_gnss:
             self._held_beside_gnss = held
             self.log.info("px4_estimates_held" if held else "px4_estimates_resumed",
-                          reason="GNSS healthy: EKF2 fuses external vision only relative to GNSS" if held
+                          reason="no GNSS outage: EKF2 fuses external vision only relative to GNSS" if held
                           else f"health {self.health.name}")
         if held:
             self.counters["px4_held_beside_gnss"] += 1

@@ -389,7 +389,7 @@ def test_px4_gets_estimates_only_once_gnss_is_lost(beside_gnss: bool) -> None:
     outage = (T0_US + 6_000_000, T0_US + 20_000_000)
     b = Bench(sets=["safety.px4_outage=vouch", f"output.px4_beside_gnss={str(beside_gnss).lower()}"],
               peer=Peer(flight=Flight(outage_us=outage), autopilot=mav2.MAV_AUTOPILOT_PX4))
-    b.run(12.0)
+    b.run(24.0)
     assert b.core.ap_kind == "px4" and b.core.filter is not None and b.core.filter.initialized
     stamps = [m.usec for m in b.vpe()]
     assert stamps, "nothing sent, even in the outage"
@@ -399,4 +399,5 @@ def test_px4_gets_estimates_only_once_gnss_is_lost(beside_gnss: bool) -> None:
     else:
         assert before == [] and b.core.counters["px4_held_beside_gnss"] > 50
         assert min(stamps) < outage[0] + 2_000_000  # from the outage's detection on
-        assert len(stamps) > 60  # and on through it (30 Hz, 6 s)
+        assert len(stamps) > 300  # and on through it (30 Hz, 14 s)
+        assert max(stamps) < outage[1] + 2_000_000  # and not once GNSS is back (EKF2 takes it back itself)
