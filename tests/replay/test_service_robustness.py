@@ -154,7 +154,9 @@ class TestPx4:
         async def main() -> tuple[Peer, int]:
             fl = Flight(outage_us=(T0_US + 4_000_000, T0_US + 7_000_000))
             peer = Peer(flight=fl, autopilot=mav2.MAV_AUTOPILOT_PX4)
-            svc, _log, task = await _session(["output.odometry=true"], peer)
+            # px4_beside_gnss: by default a PX4 is sent nothing outside an outage (and nothing in one with
+            # safety.px4_outage = "stop"); the frames are what this checks
+            svc, _log, task = await _session(["output.odometry=true", "output.px4_beside_gnss=true"], peer)
             await fly(peer, 9.0, speed=SPEED)
             assert svc.core.convention == "wgs84"
             return peer, await _finish(svc, task, peer)
