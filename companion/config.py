@@ -246,6 +246,12 @@ SCHEMA: tuple[Key, ...] = (
         "fused as y^q while the autopilot does not navigate on our estimate), always (fused as y^q; the "
         "behaviour before the closed-loop flights). A direct MTi's attitude is always fused",
         choices=("initialise", "independent", "always")),
+    Key("filter", "imu_noise_meter", bool, True, "",
+        "raise the gyro and accelerometer noise densities to the white noise the IMU samples carry (measured "
+        "from their second differences, estimator/imu_noise.py; never below the configured densities, never "
+        "lowered in an outage)"),
+    Key("filter", "imu_noise_max_factor", float, 20.0, "",
+        "the largest factor imu_noise_meter may put on a configured noise density", 1, 100),
     Key("filter", "init_yaw_sigma_rad", float, 0.35, "rad",
         "1-sigma of the heading the filter starts from (an autopilot's compass heading on the ground can be "
         "10 deg off); 0 = preset (the attitude sigma)", 0, 3.2, param="NAV_INIT_YSIG"),

@@ -90,6 +90,7 @@ from estimator.adaptive import AccelNoiseAdapter, NoiseAdapterConfig
 from estimator.filter import FilterConfig, FilterFault, NavFilter
 from estimator.geodesy import Origin, fix_from_geodetic
 from estimator.imu_deltas import DeltaAccumulator
+from estimator.imu_noise import ImuNoiseMeter
 from estimator.integrity import MonitorLimits, horizontal_sigma
 from estimator.latency import GnssLatencyEstimator
 from estimator.quaternion import euler_zyx_from_quat
@@ -210,6 +211,11 @@ class Core:
         # the accelerometer noise fitted to the GNSS velocity innovations (estimator.adaptive; filter.adaptive_noise)
         self.acc_noise = AccelNoiseAdapter(NoiseAdapterConfig(scale_max=float(cfg["filter.adaptive_noise_max"]) ** 2))
         self._acc_noise_logged = 1.0
+        # the IMU samples' own white noise (estimator.imu_noise): raises the filter's densities, never lowers them
+        self.imu_noise = ImuNoiseMeter()
+        self._imu_noise_next_us = 0
+        self._imu_noise_factors = (1.0, 1.0)  # (gyro, accelerometer) density factors applied
+        self._imu_noise_logged = (1.0, 1.0)
         # the headings flown with GNSS good since the filter started: is the dead reckoning calibrated?
         self.heading_span = HeadingSpan()
         self.mapper = TimeMapper()
@@ -534,6 +540,9 @@ class Core:
         self.last_imu_us = s.t_us
         self.last_imu_host_us = host_us
         self.imu_count += 1
+        if lost:
+            self.imu_noise.restart()
+        self.imu_noise.observe(s.t_us, s.gyro_body_radps, s.acc_body_mps2)
         self._watchdog(host_us)
         if not self.imu_alive:
             self.imu_alive = True
@@ -580,6 +589,9 @@ class Core:
             acc.restart()  # the filter stayed where it was: the next sample is held back to there
             self._filter_fault(exc)
             return
+        if s.t_us >= self._imu_noise_next_us:
+            self._imu_noise_next_us = s.t_us + 1_000_000
+            self._apply_imu_noise(f)
         if self.safety.active:
             q = f.x[6:10] if self.cfg["safety.dr_attitude"] == "filter" else None  # the state's q, wxyz
             self.safety.on_imu(s, q)
@@ -717,7 +729,8 @@ class Core:
         r = reports[0]
         if r.source != "gnss_vel" or r.dim < 2 or r.mode is not Mode.NORMAL:
             return
-        scale = self.acc_noise.observe(r.innovation[:2], r.innovation_cov[:2, :2])
+        scale = max(self.acc_noise.observe(r.innovation[:2], r.innovation_cov[:2, :2]),
+                    self._imu_noise_factors[1] ** 2)
         if scale != f.acc_noise_scale:
             f.set_acc_noise_scale(scale)
         factor = self.acc_noise.density_factor
@@ -727,6 +740,36 @@ class Core:
                           density_mps2_rthz=round(factor * self.fcfg.acc_noise_density, 4),
                           mean_nis_ratio=round(self.acc_noise.mean_ratio, 2), fixes=self.acc_noise.used,
                           t_s=round(r.t_us * 1e-6, 1))
+
+    def _apply_imu_noise(self, f: NavFilter) -> None:
+        """Once a second: the filter's gyro and accelerometer white-noise densities raised to what the IMU's
+        samples carry (``filter.imu_noise_meter``; estimator.imu_noise), never below the configured ones and at
+        most ``filter.imu_noise_max_factor`` times them. In an outage they may rise, never fall: nothing there
+        may make the covariance claim more."""
+        m = self.imu_noise
+        if not bool(self.cfg["filter.imu_noise_meter"]) or not m.ready:
+            return
+        cap = float(self.cfg["filter.imu_noise_max_factor"])
+
+        def factor(measured: float, configured: float) -> float:
+            if not (configured > 0.0 and math.isfinite(measured)):
+                return 1.0
+            return min(max(measured / configured, 1.0), cap)
+
+        fg = factor(m.gyro_density_radps_rthz, self.fcfg.gyro_noise_density)
+        fa = factor(m.acc_density_mps2_rthz, self.fcfg.acc_noise_density)
+        if self.health is Health.OUTAGE:
+            fg, fa = max(fg, self._imu_noise_factors[0]), max(fa, self._imu_noise_factors[1])
+        self._imu_noise_factors = (fg, fa)
+        f.set_gyro_noise_scale(fg * fg)
+        adaptive = self.acc_noise.scale if bool(self.cfg["filter.adaptive_noise"]) else 1.0
+        f.set_acc_noise_scale(max(fa * fa, adaptive))
+        lg, la = self._imu_noise_logged
+        if max(abs(math.log(fg / lg)), abs(math.log(fa / la))) > math.log(1.25):
+            self._imu_noise_logged = (fg, fa)
+            self.log.info("imu_noise_measured", gyro_density_radps_rthz=round(m.gyro_density_radps_rthz, 6),
+                          acc_density_mps2_rthz=round(m.acc_density_mps2_rthz, 5),
+                          gyro_factor=round(fg, 2), acc_factor=round(fa, 2), t_s=round(f.t_us * 1e-6, 1))
 
     def _on_gnss(self, g: GnssGeodetic, host_us: int, *, mavlink: bool = False) -> None:
         self.last_geodetic = g
@@ -983,8 +1026,10 @@ class Core:
         if abs(att.t_us - t) > 1_000_000 or abs(fix.t_us - t) > 1_000_000:
             return  # attitude or fix too old to start from
         f = NavFilter(self.fcfg)
-        if bool(self.cfg["filter.adaptive_noise"]):
-            f.set_acc_noise_scale(self.acc_noise.scale)  # a property of the sensor: kept over restarts
+        # the noise scales are properties of the sensor: kept over restarts
+        fg, fa = self._imu_noise_factors
+        f.set_gyro_noise_scale(fg * fg)
+        f.set_acc_noise_scale(max(fa * fa, self.acc_noise.scale if bool(self.cfg["filter.adaptive_noise"]) else 1.0))
         rot = rot_ned_from_body(att.q_ned_from_body_wxyz)
         lever = np.array([self.cfg["frames.lever_arm_x_m"], self.cfg["frames.lever_arm_y_m"],
                           self.cfg["frames.lever_arm_z_m"]], dtype=float)
@@ -1358,6 +1403,8 @@ class Core:
                 if bool(self.cfg["filter.adaptive_noise"]):
                     est["acc_noise_factor"] = round(self.acc_noise.density_factor, 2)
                 est["heading_span_deg"] = round(self.heading_span.span_deg, 1)
+                if bool(self.cfg["filter.imu_noise_meter"]):
+                    est["imu_noise_factors"] = [round(v, 2) for v in self._imu_noise_factors]
                 self.log.info("stats", estimates=self.estimates_sent, health=self.health.value,
                               reset_counter=self.reset_counter, **est, **nis, **dict(self.counters))
             self._next_stats_us = host_us + 10_000_000

@@ -251,6 +251,7 @@ class NavFilter:
         self._q_dt = -1.0
         self._offset_phi = 1.0
         self._acc_noise_scale = 1.0  # on acc_noise_density**2 (estimator.adaptive; set_acc_noise_scale)
+        self._gyro_noise_scale = 1.0  # on gyro_noise_density**2 (estimator.imu_noise; set_gyro_noise_scale)
         self.config = config if config is not None else FilterConfig()  # derived tables: the setter
         n = self._n
         self._x = np.zeros(n)
@@ -509,6 +510,22 @@ class NavFilter:
             self._acc_noise_scale = s
             self._q_dt = -1.0  # noise tables rebuilt at the next predict
 
+    @property
+    def gyro_noise_scale(self) -> float:
+        """The factor on the gyro white-noise variance ``gyro_noise_density**2`` (1 = as configured)."""
+        return self._gyro_noise_scale
+
+    def set_gyro_noise_scale(self, scale: float) -> None:
+        """Scale the gyro white-noise variance (not in the paper: the measured sample noise of
+        ``estimator.imu_noise``). At least 1: the configured density is the floor. Takes effect at the next
+        predict; state and covariance untouched."""
+        s = float(scale)
+        if not (math.isfinite(s) and s >= 1.0):
+            raise ValueError(f"gyro noise scale must be finite and >= 1, got {scale!r}")
+        if s != self._gyro_noise_scale:
+            self._gyro_noise_scale = s
+            self._q_dt = -1.0  # noise tables rebuilt at the next predict
+
     def _reject_imu(self, reason: str) -> None:
         self.rejected_imu += 1
         self.last_rejection = f"imu: {reason}"
@@ -516,7 +533,8 @@ class NavFilter:
     def _noise_tables(self, dt: float) -> None:
         """Q (additive form) and Qn (augmented form) parts that depend only on dt; cached."""
         cfg = self.config
-        qa, qg = self._acc_noise_scale * cfg.acc_noise_density**2, cfg.gyro_noise_density**2
+        qa = self._acc_noise_scale * cfg.acc_noise_density**2
+        qg = self._gyro_noise_scale * cfg.gyro_noise_density**2
         n = self._n
         Q = np.zeros((n, n))
         i3 = np.eye(3)
