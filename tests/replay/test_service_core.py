@@ -394,9 +394,12 @@ def test_px4_gets_estimates_only_once_gnss_is_lost(beside_gnss: bool) -> None:
     stamps = [m.usec for m in b.vpe()]
     assert stamps, "nothing sent, even in the outage"
     before = [t for t in stamps if t < outage[0]]
+    texts = [str(m.text) for m in b.peer.of_type("STATUSTEXT")]
     if beside_gnss:
         assert len(before) > 50 and b.core.counters["px4_held_beside_gnss"] == 0
+        assert not [t for t in texts if t.startswith("Nav: PX4:")]
     else:
+        assert "Nav: PX4: estimates only in a GNSS outage" in texts
         assert before == [] and b.core.counters["px4_held_beside_gnss"] > 50
         assert min(stamps) < outage[0] + 2_000_000  # from the outage's detection on
         assert len(stamps) > 300  # and on through it (30 Hz, 14 s)
