@@ -470,7 +470,7 @@ class Core:
             if kind == "px4" and not bool(self.cfg["output.px4_beside_gnss"]):
                 # said once: an integrator who set EKF2_EV_CTRL would otherwise wonder why EKF2 never fuses us
                 stop = self.cfg["safety.px4_outage"] == "stop"
-                self.text("notice", "Nav: PX4: no estimates sent (safety.px4_outage stop)" if stop
+                self.text("notice", "Nav: PX4: no estimates (safety.px4_outage=stop)" if stop
                           else "Nav: PX4: estimates only in a GNSS outage")
         self.ap_heard_host_us = host_us
         self.log.info("autopilot", sysid=self.ap_sysid, compid=compid, kind=self.ap_kind)
