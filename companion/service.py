@@ -1528,7 +1528,7 @@ class Core:
         trial = Config(self.cfg.as_dict())
         trial.set(path, value, notify=False)
         try:
-            NavFilter._validate_config(self._filter_config_for(trial))
+            NavFilter.validate_config(self._filter_config_for(trial))
         except ValueError as exc:
             return f"refused, the filter would be unsafe: {exc}"
         return ""
@@ -1627,6 +1627,14 @@ class DropOldestQueue:
         items = list(self._q)
         self._q.clear()
         return items
+
+    def oldest(self) -> Any | None:
+        """The item that has waited longest (None when empty); it stays queued."""
+        return self._q[0] if self._q else None
+
+    def snapshot(self) -> list[Any]:
+        """The queued items, oldest first; they stay queued."""
+        return list(self._q)
 
     def __len__(self) -> int:
         return len(self._q)
@@ -1907,7 +1915,8 @@ class Service:
         """The oldest queued input has waited over notify.STALL_US: the estimation path is not consuming."""
         from companion.notify import STALL_US
 
-        return len(self.queue) > 0 and host_us - int(self.queue._q[0][2]) > STALL_US
+        oldest = self.queue.oldest()
+        return oldest is not None and host_us - int(oldest[2]) > STALL_US
 
     async def _ticker(self) -> None:
         started_s = time.monotonic()

@@ -289,7 +289,7 @@ class NavFilter:
 
     @config.setter
     def config(self, cfg: FilterConfig) -> None:
-        self._validate_config(cfg)
+        self.validate_config(cfg)
         n = M.N_STATE + (3 if cfg.ahrs_offset else 0) + (3 if cfg.gyro_drift else 0)
         gd = slice(n - 3, n) if cfg.gyro_drift else None
         old = cast("FilterConfig | None", getattr(self, "_cfg", None))
@@ -325,7 +325,7 @@ class NavFilter:
         self._q_dt = -1.0  # noise tables rebuilt at the next predict
 
     @staticmethod
-    def _validate_config(cfg: FilterConfig) -> None:
+    def validate_config(cfg: FilterConfig) -> None:
         """ValueError naming the first invalid field (the service validates a new config with it)."""
         if not (math.isnan(cfg.init_yaw_sigma_rad) or cfg.init_yaw_sigma_rad > 0.0):
             raise ValueError(f"init_yaw_sigma_rad must be positive or NaN, got {cfg.init_yaw_sigma_rad!r}")

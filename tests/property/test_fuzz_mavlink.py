@@ -178,5 +178,5 @@ class TestRecovery:
             want.append(t_us)
             tail = frame[: len(frame) // 2] if truncated_tail else b""
             rx(garbage + frame + tail, 0)
-        got = [m.time_usec for _name, m, _host in list(svc.queue._q) if m.get_type() == "HIGHRES_IMU"]
+        got = [m.time_usec for _name, m, _host in svc.queue.snapshot() if m.get_type() == "HIGHRES_IMU"]
         assert got == want

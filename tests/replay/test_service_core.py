@@ -214,7 +214,9 @@ class TestQueue:
         for i in range(10):
             q.put(i)
         assert len(q) == 4 and q.dropped == 6
-        assert list(q._q) == [6, 7, 8, 9]
+        assert q.snapshot() == [6, 7, 8, 9]
+        assert q.oldest() == 6 and len(q) == 4  # looked at, not taken (the stall check reads its wait)
+        assert DropOldestQueue(2).oldest() is None
 
 
 class TestSystemdWatchdog:

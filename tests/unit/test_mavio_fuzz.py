@@ -46,6 +46,6 @@ class TestReceivePathNeverRaises:
         rx = svc._make_rx(link)
         for k, data in enumerate(chunks):
             rx(data, 1_000_000 + k * 10_000)
-        for name, m, host_us in list(svc.queue._q):
+        for name, m, host_us in svc.queue.snapshot():
             svc.core.on_message(m, host_us, name)
         assert svc.core.counters.get("handler_error", 0) == 0
