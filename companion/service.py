@@ -97,6 +97,7 @@ from estimator.quaternion import euler_zyx_from_quat
 from estimator.types import (
     AttitudeSample,
     FixType,
+    FloatArray,
     FusionReport,
     GnssFix,
     GnssGeodetic,
@@ -927,11 +928,15 @@ class Core:
         if any(r.fused for r in reports):
             self.counters["gnss_fused_in_outage"] += 1
 
+    def _lever_arm_body_m(self) -> FloatArray:
+        """The GNSS antenna's position in the body frame (frames.lever_arm_*_m), FRD, m."""
+        return np.array([self.cfg["frames.lever_arm_x_m"], self.cfg["frames.lever_arm_y_m"],
+                         self.cfg["frames.lever_arm_z_m"]], dtype=float)
+
     def _fix_for_filter(self, fix: GnssFix, f: NavFilter) -> GnssFix:
         """Antenna -> IMU reference point (lever arm), velocity as configured (see module docstring)."""
         st = f.state()
-        lever = np.array([self.cfg["frames.lever_arm_x_m"], self.cfg["frames.lever_arm_y_m"],
-                          self.cfg["frames.lever_arm_z_m"]], dtype=float)
+        lever = self._lever_arm_body_m()
         rot = rot_ned_from_body(st.q_ned_from_body_wxyz)
         pos = fix.pos_ned_m
         vel = fix.vel_ned_mps
@@ -1036,8 +1041,7 @@ class Core:
         f.set_gyro_noise_scale(fg * fg)
         f.set_acc_noise_scale(max(fa * fa, self.acc_noise.scale if bool(self.cfg["filter.adaptive_noise"]) else 1.0))
         rot = rot_ned_from_body(att.q_ned_from_body_wxyz)
-        lever = np.array([self.cfg["frames.lever_arm_x_m"], self.cfg["frames.lever_arm_y_m"],
-                          self.cfg["frames.lever_arm_z_m"]], dtype=float)
+        lever = self._lever_arm_body_m()
         vel = np.zeros(3) if fix.vel_ned_mps is None else np.nan_to_num(fix.vel_ned_mps, nan=0.0)
         # the fix is older than the IMU sample we start at (its age plus the gap to this sample)
         age_s = (t - fix.t_us) * 1e-6 + (fix.age_s if math.isfinite(fix.age_s) else 0.0)
