@@ -682,8 +682,7 @@ class Core:
                 self.counters["gps_same_time_changed"] += 1
                 g = decode_gps(msg, self.unix.to_boot_us(t_raw) or t_raw)
                 if self.origin is not None:
-                    fix = fix_from_geodetic(self.origin, g, self.convention)  # type: ignore[arg-type]
-                    fails = quality_failures(fix, self.detector.cfg)
+                    fix, fails, _zero = self._judge_fix(g)
                     if fails:
                         self._forget_consistency()
                         for tr in self.detector.on_fix(fix, fails).transitions:
@@ -777,20 +776,25 @@ class Core:
                           acc_density_mps2_rthz=round(m.acc_density_mps2_rthz, 5),
                           gyro_factor=round(fg, 2), acc_factor=round(fa, 2), t_s=round(f.t_us * 1e-6, 1))
 
+    def _judge_fix(self, g: GnssGeodetic) -> tuple[GnssFix, list[str], bool]:
+        """A fix in the local frame (the origin is known), the quality checks it fails (a fix of zeros among
+        them) and whether it is one: the one fix-quality path of MAVLink and direct GNSS alike."""
+        assert self.origin is not None
+        zero = _zero_fix(g)
+        fix = fix_from_geodetic(self.origin, g, self.convention)  # type: ignore[arg-type]
+        return fix, quality_failures(fix, self.detector.cfg) + (["fix of zeros"] if zero else []), zero
+
     def _on_gnss(self, g: GnssGeodetic, host_us: int, *, mavlink: bool = False) -> None:
         self.last_geodetic = g
         self.last_fix_host_us = host_us
-        zero = g.fix_type >= FixType.FIX_2D and is_zero_fix(g.lat_deg, g.lon_deg, g.alt_m)
-        extra = ["fix of zeros"] if zero else []
         if self.origin is None:
             probe = GnssFix(g.t_us, np.zeros(3), None, g.fix_type, g.hdop, g.vdop, g.h_acc_m, g.v_acc_m,
                             g.vel_acc_mps, g.num_sats)
-            if not quality_failures(probe, self.detector.cfg) and not extra and self.first_good_geo is None:
+            if not quality_failures(probe, self.detector.cfg) and not _zero_fix(g) and self.first_good_geo is None:
                 self.first_good_geo = g
                 self.log.info("first_good_fix", lat=g.lat_deg, lon=g.lon_deg, alt_m=g.alt_m)
             return
-        fix = fix_from_geodetic(self.origin, g, self.convention)  # type: ignore[arg-type]
-        failures = quality_failures(fix, self.detector.cfg) + extra
+        fix, failures, zero = self._judge_fix(g)
         d = self.detector.on_fix(fix, failures)
         for tr in d.transitions:
             self._transition(tr)
@@ -1605,6 +1609,11 @@ class Core:
             self.log.info("ftp_answered", count=n, request=int(bytes(msg.payload)[3]), path=ftp.path_of(msg.payload),
                           reply="ACK" if opcode == ftp.ACK else "NAK", error=error, **sender)
         self.emit(link, self.enc.ftp(msg.get_srcSystem(), msg.get_srcComponent(), payload))
+
+
+def _zero_fix(g: GnssGeodetic) -> bool:
+    """A position fix whose coordinates are all zero (a receiver that reports zeros: docs/operations.md)."""
+    return g.fix_type >= FixType.FIX_2D and is_zero_fix(g.lat_deg, g.lon_deg, g.alt_m)
 
 
 # ======================================================================== asyncio service

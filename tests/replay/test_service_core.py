@@ -273,6 +273,19 @@ class TestGpsRepeats:
         assert b.core.counters["gps_same_time_changed"] == 1
         assert any("NO_FIX" in t for t in b.peer.texts())
 
+    def test_same_time_fix_of_zeros_is_an_outage(self) -> None:
+        """The last fix re-sent with the same time_usec, good figures and a position of zeros: the one
+        fix-quality path (Core._judge_fix) calls it a fix of zeros here too, not only on a new stamp."""
+        b = Bench()
+        b.run(3.0)
+        m = b.peer.gps_msg(b.core.last_gps_time[1])
+        m.lat = m.lon = m.alt = 0
+        b.peer.send(m)
+        b.deliver()
+        assert b.core.health.value == "outage"
+        assert b.core.counters["gps_same_time_changed"] == 1
+        assert any("fix of zeros" in t for t in b.peer.texts())
+
 
 class TestLiveTuning:
     """A PARAM_SET of a noise setting reaches the running filter without resetting it."""
