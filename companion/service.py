@@ -279,7 +279,7 @@ class Core:
         self._prev_good_fix: GnssFix | None = None
         self._ekf_want: int | None = None
         self._ekf_acked: int | None = None
-        self._ekf_pending: dict[str, Any] | None = None
+        self._ekf_pending: _SourceSetCommand | None = None
         self._switch_back_due_us: int | None = None
         # liveness (host time)
         self.seen_host_us: dict[str, int] = {}
@@ -1226,7 +1226,7 @@ class Core:
         if self._ekf_want == wanted and (self._ekf_pending is not None or self._ekf_acked == wanted):
             return
         self._ekf_want = wanted
-        self._ekf_pending = {"set": wanted, "attempts": 0, "sent_us": 0, "why": why}
+        self._ekf_pending = _SourceSetCommand(wanted, why)
         self._send_ekf_source(self.host_us)
 
     def _send_ekf_source(self, host_us: int) -> None:
@@ -1234,10 +1234,10 @@ class Core:
         if p is None or self.ap_sysid is None:
             return
         msg = self.enc.command_long(self.ap_sysid, self.ap_compid, mav2.MAV_CMD_SET_EKF_SOURCE_SET,
-                                    min(p["attempts"], 255), float(p["set"]))
-        p["sent_us"] = host_us
-        p["attempts"] += 1
-        self.log.info("ekf_source_set", set=p["set"], attempt=p["attempts"], reason=p["why"])
+                                    min(p.attempts, 255), float(p.source_set))
+        p.sent_us = host_us
+        p.attempts += 1
+        self.log.info("ekf_source_set", set=p.source_set, attempt=p.attempts, reason=p.why)
         self.emit("autopilot", msg)
 
     def _on_command_ack(self, msg: Any) -> None:
@@ -1252,29 +1252,29 @@ class Core:
             return
         p = self._ekf_pending
         if msg.result == mav2.MAV_RESULT_ACCEPTED:
-            self._ekf_acked = p["set"]
+            self._ekf_acked = p.source_set
             self._ekf_pending = None
-            self.log.info("ekf_source_set_ack", set=p["set"])
-            self.text("notice", f"Nav: EKF source set {p['set']} ({p['why']})")
+            self.log.info("ekf_source_set_ack", set=p.source_set)
+            self.text("notice", f"Nav: EKF source set {p.source_set} ({p.why})")
         elif msg.result != mav2.MAV_RESULT_IN_PROGRESS:
-            self.log.warning("ekf_source_set_refused", set=p["set"], result=int(msg.result))
-            p["sent_us"] = 0 if p["attempts"] <= int(self.cfg["ekf_source.retries"]) else p["sent_us"]
-            if p["attempts"] > int(self.cfg["ekf_source.retries"]):
+            self.log.warning("ekf_source_set_refused", set=p.source_set, result=int(msg.result))
+            p.sent_us = 0 if p.attempts <= int(self.cfg["ekf_source.retries"]) else p.sent_us
+            if p.attempts > int(self.cfg["ekf_source.retries"]):
                 self._ekf_give_up(p, f"refused ({int(msg.result)})")
 
-    def _ekf_give_up(self, p: dict[str, Any], why: str) -> None:
+    def _ekf_give_up(self, p: _SourceSetCommand, why: str) -> None:
         self._ekf_pending = None
         self.counters["ekf_source_failed"] += 1
-        self.text("error", f"Nav: EKF source set {p['set']} not acknowledged: {why}")
+        self.text("error", f"Nav: EKF source set {p.source_set} not acknowledged: {why}")
 
     def _ekf_retry(self, host_us: int) -> None:
         p = self._ekf_pending
         if p is None:
             return
-        if host_us - p["sent_us"] < int(self.cfg["ekf_source.ack_timeout_s"] * 1e6):
+        if host_us - p.sent_us < int(self.cfg["ekf_source.ack_timeout_s"] * 1e6):
             return
-        if p["attempts"] > int(self.cfg["ekf_source.retries"]):
-            self._ekf_give_up(p, f"no COMMAND_ACK after {p['attempts']} attempts")
+        if p.attempts > int(self.cfg["ekf_source.retries"]):
+            self._ekf_give_up(p, f"no COMMAND_ACK after {p.attempts} attempts")
             return
         self._send_ekf_source(host_us)
 
@@ -1609,6 +1609,16 @@ class Core:
             self.log.info("ftp_answered", count=n, request=int(bytes(msg.payload)[3]), path=ftp.path_of(msg.payload),
                           reply="ACK" if opcode == ftp.ACK else "NAK", error=error, **sender)
         self.emit(link, self.enc.ftp(msg.get_srcSystem(), msg.get_srcComponent(), payload))
+
+
+@dataclasses.dataclass(slots=True)
+class _SourceSetCommand:
+    """MAV_CMD_SET_EKF_SOURCE_SET awaiting its COMMAND_ACK (sent, retried until accepted or given up)."""
+
+    source_set: int  # param1: 1 = GNSS, 2 = the companion (ekf_source.normal_set / outage_set)
+    why: str
+    attempts: int = 0
+    sent_us: int = 0  # host time of the last send (0: due now)
 
 
 def _zero_fix(g: GnssGeodetic) -> bool:
