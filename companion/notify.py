@@ -33,6 +33,7 @@ from __future__ import annotations
 
 import os
 import socket
+from dataclasses import dataclass
 from typing import Any
 
 READY_AFTER_S = 10.0  # READY=1 at the latest this long after start, even if a link is still not open
@@ -122,34 +123,43 @@ def links_open(service: Any) -> bool:
     return all(link.connected for link in service.links.values())
 
 
-def mode_text(service: Any) -> str:
-    """The one-line mode for ``systemctl status`` (duck-typed on :class:`companion.service.Service`)."""
-    from companion.outage import Health
+@dataclass(frozen=True, slots=True)
+class CoreMode:
+    """What the mode line needs from the service's core (``Core.mode()``), typed: nothing else is read."""
 
+    autopilot_heard: bool
+    imu_samples: int
+    imu_alive: bool
+    estimator_running: bool
+    origin_known: bool
+    good_fix_seen: bool
+    health: str  # companion.outage.Health's value: "waiting", "normal", "outage", "recovering"
+    health_held_s: int  # sensor seconds in that health
+
+
+def mode_text(service: Any) -> str:
+    """The one-line mode for ``systemctl status`` (duck-typed on :class:`companion.service.Service`: its
+    ``links`` and ``core.mode()``)."""
     down = [name for name, link in service.links.items() if not link.connected]
     if down:
         return f"link {', '.join(down)} not open, retrying"
-    core = service.core
-    if core.ap_heard_host_us is None:
+    m: CoreMode = service.core.mode()
+    if not m.autopilot_heard:
         return "waiting for autopilot"
-    if core.imu_count == 0:
+    if m.imu_samples == 0:
         return "waiting for autopilot: no IMU samples yet"
-    if not core.imu_alive:
+    if not m.imu_alive:
         return "IMU stream stopped, no estimates"
-    f = core.filter
-    if f is None or not f.initialized:
-        if core.origin is None and core.first_good_geo is None:
+    if not m.estimator_running:
+        if not m.origin_known and not m.good_fix_seen:
             return "aligning: waiting for a good GNSS fix"
-        if core.origin is None:
+        if not m.origin_known:
             return "aligning: waiting for the GPS origin"
         return "aligning: starting the estimator"
-    det = core.detector
-    t_us = core.last_imu_us or 0
-    held_s = 0 if det.since_us is None else max(0, int((t_us - det.since_us) / 1e6))
-    if det.state is Health.OUTAGE:
-        return f"GNSS outage, dead reckoning for {held_s} s"
-    if det.state is Health.RECOVERING:
-        return f"GNSS recovering for {held_s} s, checking it against the estimate"
-    if det.state is Health.NORMAL:
+    if m.health == "outage":
+        return f"GNSS outage, dead reckoning for {m.health_held_s} s"
+    if m.health == "recovering":
+        return f"GNSS recovering for {m.health_held_s} s, checking it against the estimate"
+    if m.health == "normal":
         return "normal: GNSS-aided estimates to the autopilot"
     return "aligning: waiting for a good GNSS fix"

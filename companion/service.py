@@ -81,6 +81,7 @@ from companion.mavio import (
     rot_ned_from_body,
     state_is_finite,
 )
+from companion.notify import CoreMode
 from companion.outage import Health, OutageConfig, OutageDetector, Transition, is_zero_fix, quality_failures
 from companion.params import ParamServer, ParamValue
 from companion.recorder import SERIAL_DEVICE
@@ -1353,6 +1354,19 @@ class Core:
         for m in self.enc.estimate(sent, self.reset_counter, out, quality):
             self.emit("autopilot", m)
         self.estimates_sent += 1
+
+    def mode(self) -> CoreMode:
+        """The facts of the systemd mode line (companion.notify.mode_text)."""
+        det = self.detector
+        t_us = self.last_imu_us or 0
+        f = self.filter
+        return CoreMode(
+            autopilot_heard=self.ap_heard_host_us is not None, imu_samples=self.imu_count,
+            imu_alive=self.imu_alive, estimator_running=f is not None and f.initialized,
+            origin_known=self.origin is not None, good_fix_seen=self.first_good_geo is not None,
+            health=det.state.value,
+            health_held_s=0 if det.since_us is None else max(0, int((t_us - det.since_us) / 1e6)),
+        )  # fmt: skip
 
     def _px4_held_beside_gnss(self) -> bool:
         """On a PX4, send nothing outside a GNSS outage (``output.px4_beside_gnss`` false; from the
