@@ -47,8 +47,6 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 
-import numpy as np
-
 from estimator.types import FloatArray
 
 
@@ -63,36 +61,43 @@ class ImuNoiseConfig:
 
 
 class _SecondDifference:
-    """Per-axis density^2 of one series (samples, or block means) from its weighted second differences."""
+    """Per-axis density^2 of one series (samples, or block means) from its weighted second differences.
+
+    Plain floats, not small numpy arrays: it runs on every IMU sample (about 10 us where the arrays cost 50)."""
 
     def __init__(self, config: ImuNoiseConfig, *, fine: bool) -> None:
         self.config = config
         self.fine = fine  # the sample scale (its spacings are held to max_spacing_s)
-        self.var = np.zeros(6)  # gyro x y z, accelerometer x y z
+        self.var = [0.0] * 6  # gyro x y z, accelerometer x y z
         self.count = 0
         self.seen_s = 0.0
-        self._prev: list[tuple[float, FloatArray]] = []
+        self._prev: list[tuple[float, tuple[float, ...]]] = []
 
     def restart(self) -> None:
         self._prev.clear()
 
-    def add(self, t_s: float, v: FloatArray) -> None:
-        self._prev.append((t_s, v))
-        if len(self._prev) < 3:
+    def add(self, t_s: float, v: tuple[float, ...]) -> None:
+        prev = self._prev
+        prev.append((t_s, v))
+        if len(prev) < 3:
             return
-        (t0, x0), (t1, x1), (t2, x2) = self._prev[-3:]
-        del self._prev[0]
+        (t0, x0), (t1, x1), (t2, x2) = prev
+        del prev[0]
         h1, h2 = t1 - t0, t2 - t1
-        if not (h1 > 0.0 and h2 > 0.0) or max(h1, h2) > self.config.max_spacing_ratio * min(h1, h2):
+        c = self.config
+        if not (h1 > 0.0 and h2 > 0.0) or max(h1, h2) > c.max_spacing_ratio * min(h1, h2):
             return
-        if self.fine and max(h1, h2) > self.config.max_spacing_s:
+        if self.fine and max(h1, h2) > c.max_spacing_s:
             return
         h = 0.5 * (h1 + h2)
-        e = (h1 * x2 - (h1 + h2) * x1 + h2 * x0) ** 2 / (h1 * h1 + (h1 + h2) ** 2 + h2 * h2) * h
+        k = h / (h1 * h1 + (h1 + h2) ** 2 + h2 * h2)
         # a plain mean until the memory is full, then the exponential one (a single triple is a chi-square
         # of one degree of freedom: it must not weigh as much as the seconds after it)
-        w = max(1.0 / (self.count + 1), 1.0 - math.exp(-h / self.config.tau_s))
-        self.var = self.var + w * (e - self.var)
+        w = max(1.0 / (self.count + 1), 1.0 - math.exp(-h / c.tau_s))
+        var = self.var
+        for i in range(6):
+            d = h1 * x2[i] - (h1 + h2) * x1[i] + h2 * x0[i]
+            var[i] += w * (d * d * k - var[i])
         self.count += 1
         self.seen_s += h
 
@@ -108,8 +113,14 @@ class ImuNoiseMeter:
             raise ValueError(f"ImuNoiseConfig out of range: {c}")
         self._fine = _SecondDifference(c, fine=True)
         self._coarse = _SecondDifference(c, fine=False)
-        self._block: list[tuple[float, FloatArray]] = []
-        self._last_t_us: int | None = None
+        self._last_t_s: float | None = None
+        self._clear_block()
+
+    def _clear_block(self) -> None:
+        self._n = 0  # samples in the block being summed
+        self._sum_t = 0.0
+        self._sum_v = [0.0] * 6
+        self._gap_lo, self._gap_hi = math.inf, 0.0  # sample spacings inside the block
 
     @property
     def triples(self) -> int:
@@ -119,47 +130,54 @@ class ImuNoiseMeter:
         """A hole in the stream: the next triple and block start after it (the averages are kept)."""
         self._fine.restart()
         self._coarse.restart()
-        self._block.clear()
-        self._last_t_us = None
+        self._clear_block()
+        self._last_t_s = None
 
     def observe(self, t_us: int, gyro_body_radps: FloatArray, acc_body_mps2: FloatArray) -> None:
         """One IMU sample (rate and specific force, body frame). Non-finite samples and time not moving
         forward break the run and count nothing."""
-        v = np.concatenate([np.asarray(gyro_body_radps, dtype=np.float64).reshape(3),
-                            np.asarray(acc_body_mps2, dtype=np.float64).reshape(3)])
-        if not np.isfinite(v).all() or (self._last_t_us is not None and t_us <= self._last_t_us):
+        g, a = gyro_body_radps, acc_body_mps2
+        v = (float(g[0]), float(g[1]), float(g[2]), float(a[0]), float(a[1]), float(a[2]))
+        t_s = t_us * 1e-6
+        last = self._last_t_s
+        if not math.isfinite(sum(v)) or (last is not None and t_s <= last):
             self.restart()
             return
-        self._last_t_us = int(t_us)
-        t_s = t_us * 1e-6
+        self._last_t_s = t_s
         self._fine.add(t_s, v)
-        self._block.append((t_s, v))
-        if len(self._block) == self.config.block:
-            ts = np.array([b[0] for b in self._block])
-            gaps = np.diff(ts)
-            if gaps.min() > 0.0 and gaps.max() <= min(self.config.max_spacing_ratio * gaps.min(),
-                                                      self.config.max_spacing_s):
-                self._coarse.add(float(ts.mean()), np.mean([b[1] for b in self._block], axis=0))
+        if self._n:
+            gap = t_s - last  # type: ignore[operator]
+            self._gap_lo, self._gap_hi = min(self._gap_lo, gap), max(self._gap_hi, gap)
+        self._n += 1
+        self._sum_t += t_s
+        sv = self._sum_v
+        for i in range(6):
+            sv[i] += v[i]
+        c = self.config
+        if self._n == c.block:
+            n = float(self._n)
+            if self._gap_hi <= min(c.max_spacing_ratio * self._gap_lo, c.max_spacing_s):
+                self._coarse.add(self._sum_t / n, tuple(x / n for x in sv))
             else:
                 self._coarse.restart()
-            self._block.clear()
+            self._clear_block()
 
     @property
     def ready(self) -> bool:
         return self._fine.seen_s >= self.config.min_s and self._coarse.seen_s >= self.config.min_s
 
-    def _density(self, axes: slice) -> float:
+    def _density(self, axes: range) -> float:
         if not self.ready:
             return math.nan
         # per axis the smaller of the two scales (module docstring, "Two scales"), then the largest axis
-        return math.sqrt(float(np.minimum(self._fine.var[axes], self._coarse.var[axes]).max()))
+        return math.sqrt(max(min(self._fine.var[i], self._coarse.var[i]) for i in axes))
 
     @property
     def gyro_density_radps_rthz(self) -> float:
         """The largest axis's gyro white-noise density; NaN until ``min_s`` seconds of both scales."""
-        return self._density(slice(0, 3))
+        return self._density(range(0, 3))
 
     @property
     def acc_density_mps2_rthz(self) -> float:
         """The largest axis's accelerometer white-noise density; NaN until ``min_s`` seconds of both scales."""
-        return self._density(slice(3, 6))
+        return self._density(range(3, 6))
