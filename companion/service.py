@@ -735,10 +735,8 @@ class Core:
         r = reports[0]
         if r.source != "gnss_vel" or r.dim < 2 or r.mode is not Mode.NORMAL:
             return
-        scale = max(self.acc_noise.observe(r.innovation[:2], r.innovation_cov[:2, :2]),
-                    self._imu_noise_factors[1] ** 2)
-        if scale != f.acc_noise_scale:
-            f.set_acc_noise_scale(scale)
+        self.acc_noise.observe(r.innovation[:2], r.innovation_cov[:2, :2])
+        self._set_noise_scales(f)
         factor = self.acc_noise.density_factor
         if abs(math.log(factor / self._acc_noise_logged)) > math.log(1.25):
             self._acc_noise_logged = factor
@@ -746,6 +744,14 @@ class Core:
                           density_mps2_rthz=round(factor * self.fcfg.acc_noise_density, 4),
                           mean_nis_ratio=round(self.acc_noise.mean_ratio, 2), fixes=self.acc_noise.used,
                           t_s=round(r.t_us * 1e-6, 1))
+
+    def _set_noise_scales(self, f: NavFilter) -> None:
+        """The filter's white-noise variance scales from what the service has learned of the sensor: the gyro's
+        from the IMU noise meter, the accelerometer's the larger of the meter's and ``adaptive_noise``'s."""
+        fg, fa = self._imu_noise_factors
+        adaptive = self.acc_noise.scale if bool(self.cfg["filter.adaptive_noise"]) else 1.0
+        f.set_gyro_noise_scale(fg * fg)
+        f.set_acc_noise_scale(max(fa * fa, adaptive))
 
     def _apply_imu_noise(self, f: NavFilter) -> None:
         """Once a second: the filter's gyro and accelerometer white-noise densities raised to what the IMU's
@@ -767,9 +773,7 @@ class Core:
         if self.health is Health.OUTAGE:
             fg, fa = max(fg, self._imu_noise_factors[0]), max(fa, self._imu_noise_factors[1])
         self._imu_noise_factors = (fg, fa)
-        f.set_gyro_noise_scale(fg * fg)
-        adaptive = self.acc_noise.scale if bool(self.cfg["filter.adaptive_noise"]) else 1.0
-        f.set_acc_noise_scale(max(fa * fa, adaptive))
+        self._set_noise_scales(f)
         lg, la = self._imu_noise_logged
         if max(abs(math.log(fg / lg)), abs(math.log(fa / la))) > math.log(1.25):
             self._imu_noise_logged = (fg, fa)
@@ -1041,10 +1045,7 @@ class Core:
         if abs(att.t_us - t) > 1_000_000 or abs(fix.t_us - t) > 1_000_000:
             return  # attitude or fix too old to start from
         f = NavFilter(self.fcfg)
-        # the noise scales are properties of the sensor: kept over restarts
-        fg, fa = self._imu_noise_factors
-        f.set_gyro_noise_scale(fg * fg)
-        f.set_acc_noise_scale(max(fa * fa, self.acc_noise.scale if bool(self.cfg["filter.adaptive_noise"]) else 1.0))
+        self._set_noise_scales(f)  # properties of the sensor: kept over restarts
         rot = rot_ned_from_body(att.q_ned_from_body_wxyz)
         lever = self._lever_arm_body_m()
         vel = np.zeros(3) if fix.vel_ned_mps is None else np.nan_to_num(fix.vel_ned_mps, nan=0.0)

@@ -192,6 +192,14 @@ class FilterConfig:
         return dataclasses.replace(self, **changes)  # type: ignore[arg-type]
 
 
+def _noise_scale(scale: float, sensor: str) -> float:
+    """A white-noise variance scale as a float: finite and at least 1 (the configured density is the floor)."""
+    s = float(scale)
+    if not (math.isfinite(s) and s >= 1.0):
+        raise ValueError(f"{sensor} noise scale must be finite and >= 1, got {scale!r}")
+    return s
+
+
 def _vec3(a: object) -> FloatArray | None:
     """A finite float (3,) array or None."""
     try:
@@ -503,9 +511,7 @@ class NavFilter:
         """Scale the accelerometer white-noise variance (not in the paper: the adaptive noise of
         ``estimator.adaptive``, which the service feeds from the GNSS velocity innovations). At least 1: the
         configured density is the floor. Takes effect at the next predict; state and covariance untouched."""
-        s = float(scale)
-        if not (math.isfinite(s) and s >= 1.0):
-            raise ValueError(f"acc noise scale must be finite and >= 1, got {scale!r}")
+        s = _noise_scale(scale, "acc")
         if s != self._acc_noise_scale:
             self._acc_noise_scale = s
             self._q_dt = -1.0  # noise tables rebuilt at the next predict
@@ -519,9 +525,7 @@ class NavFilter:
         """Scale the gyro white-noise variance (not in the paper: the measured sample noise of
         ``estimator.imu_noise``). At least 1: the configured density is the floor. Takes effect at the next
         predict; state and covariance untouched."""
-        s = float(scale)
-        if not (math.isfinite(s) and s >= 1.0):
-            raise ValueError(f"gyro noise scale must be finite and >= 1, got {scale!r}")
+        s = _noise_scale(scale, "gyro")
         if s != self._gyro_noise_scale:
             self._gyro_noise_scale = s
             self._q_dt = -1.0  # noise tables rebuilt at the next predict
