@@ -102,6 +102,7 @@ from estimator.types import (
     FusionReport,
     GnssFix,
     GnssGeodetic,
+    ImuIncrement,
     ImuSample,
     Mode,
     NavState,
@@ -225,6 +226,7 @@ class Core:
         # inputs
         self.direct_imu = cfg["inputs.imu"] != "mavlink"
         self.direct_gps = cfg["inputs.gps"] != "mavlink"
+        self._direct_imu_kind = ""  # "rates" or "increments" once a direct IMU sample came (logged at a change)
         self.imu_kind: str | None = None if cfg["inputs.imu_message"] == "auto" else cfg["inputs.imu_message"]
         self.att_kind: str | None = (None if cfg["inputs.attitude_message"] == "auto"
                                      else cfg["inputs.attitude_message"])
@@ -491,6 +493,10 @@ class Core:
             self.reject("direct_sample_before_time_sync")
             return
         if isinstance(sample, ImuSample):
+            kind = "increments" if isinstance(sample, ImuIncrement) else "rates"
+            if kind != self._direct_imu_kind:  # what the direct IMU sends: said once, and at every change
+                self._direct_imu_kind = kind
+                self.log.info("imu_source", message=f"direct {kind}")
             self.seen_host_us["DIRECT_IMU"] = t_host if host_us is None else host_us
             self._on_imu(dataclasses.replace(sample, t_us=t_ap), t_host if host_us is None else host_us)
         elif isinstance(sample, AttitudeSample):

@@ -43,6 +43,19 @@ with the step, as it does per sample). See docs/estimator.md, "IMU increments".
 Equivalence: when the input interval is not shorter than the filter period (input rate <= filter rate,
 the 100 Hz autopilot streams), every sample is handed over unchanged: the filter then runs exactly
 today's per-sample path (rate and specific force held over the interval ending at the sample).
+
+Increments a sensor integrated itself (``ImuIncrement``: an MTi's DeltaQ / DeltaV, coning and sculling
+compensated inside the unit at up to 2 kHz) are not re-integrated: each already *is* the motion of its
+interval, so the step composes them exactly, in floats::
+
+    q_l = q_{l-1} ⊗ dq_l      Δv_l = Δv_{l-1} + C(q_{l-1}) dv_l      (q_0 = 1, Δv_0 = 0)
+    φ_m = rotvec(q_n)         Δv_m = Δv_n
+
+(``dv_l`` in the body frame at the start of interval l, ``C(q_{l-1})`` carrying it into the frame at the
+step's start), and hands the step over as the same equivalent constant sample. A lone increment goes
+through as its own equivalent sample (``increment``), which the per-sample path integrates back into
+exactly ``dq`` and ``dv``. A rate sample arriving in a step of increments (or the reverse) is composed
+the same way, its interval integrated by the trapezoid.
 """
 
 from __future__ import annotations
@@ -51,13 +64,16 @@ import math
 
 import numpy as np
 
-from estimator.types import FloatArray, ImuSample
+from estimator.types import FloatArray, ImuIncrement, ImuSample
 
-__all__ = ["PASS_THROUGH_RATIO", "DeltaAccumulator"]
+__all__ = ["DQ_NORM_TOLERANCE", "PASS_THROUGH_RATIO", "DeltaAccumulator", "increment"]
 
 # the input counts as "not faster than the filter" (samples handed over one by one) when its smoothed
 # interval is at least this fraction of the filter period (100 Hz input with jitter, filter at 100 Hz)
 PASS_THROUGH_RATIO = 0.9
+# an increment's dq must be a unit quaternion to this tolerance (float32 on the wire: ~1e-7); anything
+# further off is not a rotation the sensor measured
+DQ_NORM_TOLERANCE = 1e-3
 
 
 class DeltaAccumulator:
@@ -91,6 +107,8 @@ class DeltaAccumulator:
         "_sc",
         "_t0",
         "_up",
+        "_xq",
+        "_xv",
         "last_rejection",
         "rejected",
         "step_us",
@@ -124,6 +142,10 @@ class DeltaAccumulator:
         self._sc = [0.0, 0.0, 0.0]  # ΔvScul: sculling
         self._dal = (0.0, 0.0, 0.0)  # Δα of the previous sub-interval
         self._dup = (0.0, 0.0, 0.0)  # Δυ of the previous sub-interval
+        # exact composition of the step (increments): q (step start -> last sample) and Δv (step-start
+        # frame); None while the step holds rate samples only (Savage's recursions above)
+        self._xq: list[float] | None = None
+        self._xv = [0.0, 0.0, 0.0]
 
     @property
     def pending(self) -> int:
@@ -156,10 +178,14 @@ class DeltaAccumulator:
         self._clear(None)
 
     def push(self, s: ImuSample) -> ImuSample | None:
-        """Add one sample; the equivalent sample of the step it completes, or None."""
+        """Add one sample (or ``ImuIncrement``); the equivalent sample of the step it completes, or None."""
         w, a = _floats(s)
         if w is None or a is None:
             self._reject("non-finite sample")
+            return None
+        inc = _increment_parts(s) if isinstance(s, ImuIncrement) else None
+        if isinstance(s, ImuIncrement) and inc is None:
+            self._reject("invalid increment")
             return None
         t = int(s.t_us)
         prev_t = self._prev_t
@@ -179,7 +205,15 @@ class DeltaAccumulator:
             self._clear(t)
             self.steps += 1
             return s
-        self._integrate(t - prev_t, w, a)
+        if inc is not None:
+            self._to_exact()
+            self._compose(inc[0], inc[1])
+            self._dal, self._dup = inc[2], inc[1]  # Δα = rotvec(dq), Δυ = dv
+            self._n += 1
+        elif self._xq is not None:
+            self._integrate(t - prev_t, w, a, exact=True)
+        else:
+            self._integrate(t - prev_t, w, a)
         self._advance(t, w, a)
         # close the step at the sample nearest to its boundary on the fixed grid of the filter period
         if self.passes_through or t >= self._next_us - 0.5 * self._dt_in_us:
@@ -204,7 +238,37 @@ class DeltaAccumulator:
         self._prev2_w, self._prev2_a = self._prev_w, self._prev_a
         self._prev_t, self._prev_w, self._prev_a = t, w, a
 
-    def _integrate(self, dt_us: int, w: tuple[float, float, float], a: tuple[float, float, float]) -> None:
+    def _to_exact(self) -> None:
+        """Carry the step's Savage sums into the exact composition (a no-op once there)."""
+        if self._xq is not None:
+            return
+        al, up, be, sc = self._al, self._up, self._be, self._sc
+        if self._n == 0:
+            self._xq, self._xv = [1.0, 0.0, 0.0, 0.0], [0.0, 0.0, 0.0]
+            return
+        self._xq = list(_quat_from_rotvec(al[0] + be[0], al[1] + be[1], al[2] + be[2]))
+        self._xv = [up[0] + 0.5 * (al[1] * up[2] - al[2] * up[1]) + sc[0],
+                    up[1] + 0.5 * (al[2] * up[0] - al[0] * up[2]) + sc[1],
+                    up[2] + 0.5 * (al[0] * up[1] - al[1] * up[0]) + sc[2]]  # fmt: skip
+
+    def _compose(self, dq: tuple[float, float, float, float], dv: tuple[float, float, float]) -> None:
+        """Δv += C(q) dv, q = q ⊗ dq (the step's exact composition, module docstring)."""
+        q = self._xq
+        assert q is not None
+        w, x, y, z = q
+        vx, vy, vz = dv
+        # C(q) v = v + 2 w (u × v) + 2 u × (u × v), u = (x, y, z)
+        cx, cy, cz = y * vz - z * vy, z * vx - x * vz, x * vy - y * vx
+        xv = self._xv
+        xv[0] += vx + 2.0 * (w * cx + y * cz - z * cy)
+        xv[1] += vy + 2.0 * (w * cy + z * cx - x * cz)
+        xv[2] += vz + 2.0 * (w * cz + x * cy - y * cx)
+        bw, bx, by, bz = dq
+        self._xq = [w * bw - x * bx - y * by - z * bz, w * bx + x * bw + y * bz - z * by,
+                    w * by - x * bz + y * bw + z * bx, w * bz + x * by - y * bx + z * bw]  # fmt: skip
+
+    def _integrate(self, dt_us: int, w: tuple[float, float, float], a: tuple[float, float, float],
+                   exact: bool = False) -> None:  # fmt: skip
         h = 1e-6 * dt_us
         pw, pa = self._prev_w, self._prev_a
         # trapezoid over the input interval ...
@@ -225,6 +289,11 @@ class DeltaAccumulator:
             dux -= k * (h1 * (a[0] - pa[0]) + h * (qa[0] - pa[0]))
             duy -= k * (h1 * (a[1] - pa[1]) + h * (qa[1] - pa[1]))
             duz -= k * (h1 * (a[2] - pa[2]) + h * (qa[2] - pa[2]))
+        if exact:  # a rate sample in a step of increments: its interval composed as one increment
+            self._compose(_quat_from_rotvec(dax, day, daz), (dux, duy, duz))
+            self._dal, self._dup = (dax, day, daz), (dux, duy, duz)
+            self._n += 1
+            return
         al, up, be, sc = self._al, self._up, self._be, self._sc
         qa, qu = self._dal, self._dup
         # c = α_{l-1} + Δα_{l-1}/6 and e = υ_{l-1} + Δυ_{l-1}/6
@@ -252,13 +321,17 @@ class DeltaAccumulator:
         assert t0 is not None
         T_s = (t - t0) * 1e-6
         al, up, be, sc = self._al, self._up, self._be, self._sc
-        phi = np.array([al[0] + be[0], al[1] + be[1], al[2] + be[2]])  # φ_m = α + β (Savage Part 1)
-        # Δv_m = υ + ½ α × υ + ΔvScul (Savage Part 2), body frame at the step start
-        dv = np.array([
-            up[0] + 0.5 * (al[1] * up[2] - al[2] * up[1]) + sc[0],
-            up[1] + 0.5 * (al[2] * up[0] - al[0] * up[2]) + sc[1],
-            up[2] + 0.5 * (al[0] * up[1] - al[1] * up[0]) + sc[2],
-        ])
+        if self._xq is not None:  # increments: the exact composition
+            phi = np.array(_rotvec_from_quat(*self._xq))
+            dv = np.array(self._xv)
+        else:
+            phi = np.array([al[0] + be[0], al[1] + be[1], al[2] + be[2]])  # φ_m = α + β (Savage Part 1)
+            # Δv_m = υ + ½ α × υ + ΔvScul (Savage Part 2), body frame at the step start
+            dv = np.array([
+                up[0] + 0.5 * (al[1] * up[2] - al[2] * up[1]) + sc[0],
+                up[1] + 0.5 * (al[2] * up[0] - al[0] * up[2]) + sc[1],
+                up[2] + 0.5 * (al[0] * up[1] - al[1] * up[0]) + sc[2],
+            ])
         dv_mid = _rotate(dv, -0.5 * phi)  # into the mid-step frame the model rotates with C(q_mid)
         # keep Δα_{l-1}, Δυ_{l-1} across the boundary (Savage's two-sample form), restart the sums
         dal, dup = self._dal, self._dup
@@ -292,3 +365,62 @@ def _rotate(v: FloatArray, theta: FloatArray) -> FloatArray:
     c, s = math.cos(ang), math.sin(ang)
     out = v * c + np.cross(k, v) * s + k * (float(k @ v) * (1.0 - c))
     return out
+
+
+_Vec = tuple[float, float, float]
+_Parts = tuple[tuple[float, float, float, float], _Vec, _Vec]  # unit dq (w >= 0), dv, rotvec(dq)
+
+
+def increment(t_us: int, dt_us: int, dq_body_wxyz: object, dv_body_mps: object) -> ImuIncrement | None:
+    """An ``ImuIncrement`` from a sensor's dq / dv over (t_us - dt_us, t_us]; None when they are not a
+    measurement (non-finite, |dq| not 1 within ``DQ_NORM_TOLERANCE``, dt not positive).
+
+    Its ``gyro_body_radps`` / ``acc_body_mps2`` are the equivalent constant sample over the interval,
+    ω = rotvec(dq) / dt and a = exp(-φ/2) dv / dt (dv carried into the interval's mid frame, which the
+    process model rotates with), so the per-sample path integrates it back into exactly dq and dv.
+    """
+    parts = _parts(dt_us, dq_body_wxyz, dv_body_mps)
+    if parts is None:
+        return None
+    dq, dv, phi = parts
+    T_s = dt_us * 1e-6
+    dv_mid = _rotate(np.array(dv), -0.5 * np.array(phi))
+    return ImuIncrement(int(t_us), dv_mid / T_s, np.array(phi) / T_s, int(dt_us), dq, dv)
+
+
+def _parts(dt_us: object, dq_in: object, dv_in: object) -> _Parts | None:
+    """(unit dq with w >= 0, dv, rotvec(dq)) as floats, or None."""
+    try:
+        w, x, y, z = (float(v) for v in dq_in)  # type: ignore[attr-defined]
+        vx, vy, vz = (float(v) for v in dv_in)  # type: ignore[attr-defined]
+        dt = int(dt_us)  # type: ignore[call-overload]
+    except (TypeError, ValueError):
+        return None
+    n = math.sqrt(w * w + x * x + y * y + z * z)
+    if not (math.isfinite(n + vx + vy + vz) and abs(n - 1.0) <= DQ_NORM_TOLERANCE and dt > 0):
+        return None
+    if w < 0.0:
+        w, x, y, z = -w, -x, -y, -z
+    dq = (w / n, x / n, y / n, z / n)
+    return dq, (vx, vy, vz), _rotvec_from_quat(*dq)
+
+
+def _increment_parts(s: ImuIncrement) -> _Parts | None:
+    """(dq, dv, rotvec(dq)) of an increment, or None when it is not valid."""
+    return _parts(s.dt_us, s.dq_body_wxyz, s.dv_body_mps)
+
+
+def _quat_from_rotvec(x: float, y: float, z: float) -> tuple[float, float, float, float]:
+    ang = math.sqrt(x * x + y * y + z * z)
+    if ang < 1e-9:
+        return (1.0 - ang * ang / 8.0, 0.5 * x, 0.5 * y, 0.5 * z)
+    k = math.sin(0.5 * ang) / ang
+    return (math.cos(0.5 * ang), k * x, k * y, k * z)
+
+
+def _rotvec_from_quat(w: float, x: float, y: float, z: float) -> tuple[float, float, float]:
+    if w < 0.0:
+        w, x, y, z = -w, -x, -y, -z
+    s = math.sqrt(x * x + y * y + z * z)
+    k = 2.0 / max(w, 1e-300) if s < 1e-9 else 2.0 * math.atan2(s, w) / s
+    return (k * x, k * y, k * z)

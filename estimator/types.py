@@ -55,6 +55,24 @@ class ImuSample:
 
 
 @dataclass(frozen=True, slots=True)
+class ImuIncrement(ImuSample):
+    """An IMU's own coning/sculling-compensated increments over the interval (t_us - dt_us, t_us].
+
+    An Xsens MTi's DeltaQ / DeltaV (MTData2 0x8030 / 0x4010, integrated inside the unit at up to 2 kHz):
+    ``dq_body_wxyz`` rotates the body frame at the interval's end into the one at its start (q(t-dt)^-1
+    ⊗ q(t), the attitude change), ``dv_body_mps`` is the specific-force velocity change in the body frame
+    at the interval's start (docs/estimator.md, "IMU increments": the convention chosen where the vendor
+    does not say). ``acc_body_mps2`` / ``gyro_body_radps`` hold the equivalent constant sample over the
+    interval (``estimator.imu_deltas.increment``), so everything that reads samples reads these too;
+    ``estimator.imu_deltas.DeltaAccumulator`` composes the increments themselves, exactly.
+    """
+
+    dt_us: int = 0
+    dq_body_wxyz: tuple[float, float, float, float] = (1.0, 0.0, 0.0, 0.0)
+    dv_body_mps: tuple[float, float, float] = (0.0, 0.0, 0.0)
+
+
+@dataclass(frozen=True, slots=True)
 class AttitudeSample:
     """The IMU's/AHRS's own attitude output, the y^q measurement of Fig. 9."""
 

@@ -8,8 +8,10 @@ Each source's ``run()`` keeps the port open until cancelled (``serialio.run_with
 with backoff when the device disappears), configures the device on every (re)open, parses the
 stream with the sans-I/O parser and calls ``on_sample`` with:
 
-- ``mti``: ``DeviceImuSample`` (specific force and rate, body FRD) and ``DeviceAttitudeSample``
-  (q_ned_from_body) - subclasses of ``ImuSample``/``AttitudeSample``;
+- ``mti``: ``DeviceImuIncrement`` (the unit's own DeltaQ / DeltaV over each output interval, body FRD;
+  ``imu_output=increments``, the default) or ``DeviceImuSample`` (specific force and rate;
+  ``imu_output=rates``, and a first-generation unit, which has no increments), and
+  ``DeviceAttitudeSample`` (q_ned_from_body) - subclasses of ``ImuIncrement``/``ImuSample``/``AttitudeSample``;
 - ``novatel`` / ``nmea``: ``DeviceGnssSample`` (a ``GnssGeodetic``; altitude above MSL).
 
 ``t_us`` is host monotonic time (``time.monotonic_ns()//1000``) of validity, from the device's own
@@ -20,7 +22,8 @@ transmission time; the device time and arrival time are kept in the sample's ext
 Set-up, each step with a 1 s acknowledgement timeout (``ack_timeout_s``):
 
 - MTi: GoToConfig (ack 0x31); SetOutputConfiguration (0xC0: PacketCounter, SampleTimeFine,
-  Quaternion at ``att_hz``, Acceleration and RateOfTurn at ``imu_hz``, StatusWord) -> ack 0xC1; a
+  Quaternion at ``att_hz``, DeltaQ and DeltaV at ``imu_hz`` (Acceleration and RateOfTurn with
+  ``imu_output=rates``), StatusWord) -> ack 0xC1; a
   first-generation unit answers Error 0x42 and gets the legacy set-up instead: SetPeriod,
   SetOutputMode (calibrated + orientation), SetOutputSettings (sample counter, quaternion), then
   ReqConfiguration; finally GoToMeasurement (ack 0x11). Without an acknowledgement the source logs
@@ -51,11 +54,13 @@ from companion.drivers.timing import (
     DeviceAttitudeSample,
     DeviceClockMapper,
     DeviceGnssSample,
+    DeviceImuIncrement,
     DeviceImuSample,
     Unwrapper,
 )
 from companion.links import LinkError, parse_device
-from estimator.types import NAN
+from estimator.imu_deltas import increment
+from estimator.types import NAN, ImuIncrement
 
 KINDS = ("mti", "novatel", "nmea")
 DEFAULT_BAUD = {"mti": 115200, "novatel": 115200, "nmea": 9600}
@@ -274,8 +279,9 @@ class MtiSource(SensorSource):
     kind = "mti"
     OPTION_TYPES: ClassVar[dict[str, type]] = {
         "imu_hz": float, "att_hz": float, "setup": bool, "ack_timeout_s": float, "format": str,
-        "backoff_min_s": float, "backoff_max_s": float, "silence_s": float,
+        "backoff_min_s": float, "backoff_max_s": float, "silence_s": float, "imu_output": str,
     }  # fmt: skip
+    IMU_OUTPUTS = ("increments", "rates")
 
     def __init__(self, *a: Any, **kw: Any) -> None:
         super().__init__(*a, **kw)
@@ -284,9 +290,18 @@ class MtiSource(SensorSource):
         self.mapper = DeviceClockMapper()
         self._stf = Unwrapper(1 << 32)
         self._pc = Unwrapper(1 << 16)
-        self.source_counters.update({"imu_samples": 0, "attitude_samples": 0, "attitude_invalid": 0,
-                                     "clipped": 0, "xbus_errors": 0, "setup_timeouts": 0})  # fmt: skip
+        self.source_counters.update({"imu_samples": 0, "imu_increments": 0, "increments_invalid": 0,
+                                     "attitude_samples": 0, "attitude_invalid": 0, "clipped": 0,
+                                     "xbus_errors": 0, "setup_timeouts": 0})  # fmt: skip
         self.generation = "unknown"  # "mk4" (MTData2) or "legacy", learnt from the set-up or the data
+        out = str(self.opt("imu_output", "increments")).lower()
+        if out not in self.IMU_OUTPUTS:
+            raise SpecError(f"bad value {out!r} for option 'imu_output' of mti; one of {', '.join(self.IMU_OUTPUTS)}")
+        self.imu_output = out
+        # the output interval an increment covers: device time between two consecutive packet counters
+        # (a lost packet's interval is not in the next one), the configured rate until measured
+        self._inc_last: tuple[int, int] | None = None  # (packet counter, device µs) of the last increment
+        self._inc_period_us = 0
 
     @property
     def imu_hz(self) -> float:
@@ -300,6 +315,7 @@ class MtiSource(SensorSource):
         self.mapper.reset()
         self._stf.reset()
         self._pc.reset()
+        self._inc_last = None
 
     def _on_data(self, chunk: bytes, arrival_us: int) -> None:
         msgs = self.parser.feed(chunk)
@@ -335,8 +351,21 @@ class MtiSource(SensorSource):
             self.source_counters["clipped"] += 1
         counters = self.source_counters
         acc_dev, gyro_dev = m.acc_mps2, m.gyro_radps
+        dq_dev = m.delta_q_wxyz if isinstance(m, xbus.MtData2) else None
+        dv_dev = m.delta_v_mps if isinstance(m, xbus.MtData2) else None
+        if dq_dev is not None and dv_dev is not None:
+            # the unit's own increments: the motion of the whole interval (preferred over the rate samples
+            # of the same packet, which would count the interval twice)
+            inc = self._increment(t_us, dev_us, pc, dq_dev, dv_dev, m.coord)
+            if inc is None:
+                counters["increments_invalid"] += 1
+            else:
+                counters["imu_increments"] += 1
+                self.emit(DeviceImuIncrement(inc.t_us, inc.acc_body_mps2, inc.gyro_body_radps, inc.dt_us,
+                                             inc.dq_body_wxyz, inc.dv_body_mps, device_time_us=dev_us,
+                                             arrival_us=arrival_us, packet_counter=pc))  # fmt: skip
         # NaN/inf propagate through the sum
-        if acc_dev is not None and gyro_dev is not None and math.isfinite(sum(acc_dev) + sum(gyro_dev)):
+        elif acc_dev is not None and gyro_dev is not None and math.isfinite(sum(acc_dev) + sum(gyro_dev)):
                 counters["imu_samples"] += 1
                 self.emit(DeviceImuSample(t_us, np.array(xbus.to_frd(acc_dev, m.coord)),
                                           np.array(xbus.to_frd(gyro_dev, m.coord)), device_time_us=dev_us,
@@ -355,6 +384,20 @@ class MtiSource(SensorSource):
                 counters["attitude_samples"] += 1
                 self.emit(DeviceAttitudeSample(t_us, np.array(q), device_time_us=dev_us, arrival_us=arrival_us,
                                                packet_counter=pc))  # fmt: skip
+
+    def _increment(self, t_us: int, dev_us: int, pc: int, dq_dev: xbus.Quat, dv_dev: xbus.Vec3,
+                   coord: str) -> ImuIncrement | None:  # fmt: skip
+        """The increment in body FRD over its output interval, or None when it is not a measurement."""
+        period = self._inc_period_us or round(1e6 / max(self.imu_hz, 1e-3))
+        last = self._inc_last
+        if last is not None and dev_us >= 0 and last[1] >= 0 and pc >= 0 and (pc - last[0]) % 65536 == 1:
+            d = dev_us - last[1]
+            if 0 < d < 1_000_000:
+                self._inc_period_us = period = d
+        self._inc_last = (pc, dev_us)
+        w, x, y, z = dq_dev
+        rx, ry, rz = xbus.to_frd((x, y, z), coord)  # a rotation's axis turns with the frame, as a vector does
+        return increment(t_us, period, (w, rx, ry, rz), xbus.to_frd(dv_dev, coord))
 
     async def _send_expect(self, link: SerialLink, frame: bytes, ack_mids: tuple[int, ...]) -> xbus.XbusFrame | None:
         def pred(m: object) -> bool:
@@ -378,9 +421,11 @@ class MtiSource(SensorSource):
         legacy = fmt == "legacy"
         if not legacy:
             every = xbus.FREQ_EVERY_PACKET
+            inertial = (xbus.XDI_DELTA_Q, xbus.XDI_DELTA_V) if self.imu_output == "increments" else \
+                (xbus.XDI_ACCELERATION, xbus.XDI_RATE_OF_TURN)  # fmt: skip
             items = [(xbus.XDI_PACKET_COUNTER, every), (xbus.XDI_SAMPLE_TIME_FINE, every),
-                     (xbus.XDI_QUATERNION, round(att_hz)), (xbus.XDI_ACCELERATION, round(imu_hz)),
-                     (xbus.XDI_RATE_OF_TURN, round(imu_hz)), (xbus.XDI_STATUS_WORD, every)]  # fmt: skip
+                     (xbus.XDI_QUATERNION, round(att_hz)), (inertial[0], round(imu_hz)),
+                     (inertial[1], round(imu_hz)), (xbus.XDI_STATUS_WORD, every)]  # fmt: skip
             rep = await self._send_expect(link, xbus.build_output_configuration(items),
                                           (xbus.MID_SET_OUTPUT_CONFIGURATION + 1, xbus.MID_ERROR))  # fmt: skip
             if rep is None:
@@ -402,7 +447,8 @@ class MtiSource(SensorSource):
             log.warning("mti_no_ack", step="GoToMeasurement")
             return
         self.configured = True
-        log.info("mti_configured", generation=self.generation, imu_hz=imu_hz, att_hz=att_hz)
+        log.info("mti_configured", generation=self.generation, imu_hz=imu_hz, att_hz=att_hz,
+                 imu_output="rates" if self.generation == "legacy" else self.imu_output)
 
     async def _setup_legacy(self, link: SerialLink, imu_hz: float) -> None:
         mode, settings = xbus.LEGACY_DEFAULT_MODE, xbus.LEGACY_DEFAULT_SETTINGS

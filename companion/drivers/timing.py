@@ -36,7 +36,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
-from estimator.types import AttitudeSample, GnssGeodetic, ImuSample
+from estimator.types import AttitudeSample, GnssGeodetic, ImuIncrement, ImuSample
 
 DEFAULT_DRIFT_PPM = 200.0
 DEFAULT_RESYNC_S = 0.5
@@ -129,6 +129,15 @@ class DeviceImuSample(ImuSample):
 
     device_time_us: int = -1  # device sample time (MTi SampleTimeFine x 100), -1 when none
     arrival_us: int = -1  # host monotonic arrival of the frame
+    packet_counter: int = -1
+
+
+@dataclass(frozen=True, slots=True)
+class DeviceImuIncrement(ImuIncrement):
+    """An ImuIncrement (the unit's DeltaQ / DeltaV) from a direct serial IMU; ``t_us`` is host monotonic."""
+
+    device_time_us: int = -1
+    arrival_us: int = -1
     packet_counter: int = -1
 
 

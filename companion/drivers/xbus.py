@@ -180,6 +180,10 @@ class MtData2:
     coord: str = "enu"  # coordinate system of the orientation/vectors (XDI bits 2-3)
     unknown_xdis: tuple[int, ...] = field(default=())
     nbytes: int = field(default=0, compare=False)  # whole frame on the wire (for its transmission time)
+    # the unit's own strapdown integration over the output interval (coning/sculling compensated inside it):
+    # DeltaQ, the attitude change, and DeltaV, the velocity change, in the sensor frame of ``coord``
+    delta_q_wxyz: Quat | None = None
+    delta_v_mps: Vec3 | None = None
 
 
 @dataclass(frozen=True, slots=True)
@@ -349,7 +353,7 @@ def decode_mtdata2(payload: bytes | memoryview, nbytes: int = 0) -> MtData2 | No
     n = len(payload)
     i = 0
     pc = stf = stc = sw = None
-    quat = euler = acc = facc = gyro = mag = None
+    quat = euler = acc = facc = gyro = mag = dq = dv = None
     temp = None
     coord = COORD_ENU
     unknown: list[int] = []
@@ -410,13 +414,21 @@ def decode_mtdata2(payload: bytes | memoryview, nbytes: int = 0) -> MtData2 | No
             if size != 4:
                 return None
             stc = _U32.unpack_from(payload, i)[0]
+        elif kind == XDI_DELTA_Q:
+            dq = _reals(payload, i, size, prec, 4)
+            if dq is None:
+                return None
+        elif kind == XDI_DELTA_V:
+            dv = _reals(payload, i, size, prec, 3)
+            if dv is None:
+                return None
         elif kind == XDI_STATUS_BYTE and size == 1:
             sw = payload[i] if sw is None else sw
         else:
             unknown.append(xdi)
         i += size
     return MtData2(pc, stf, stc, quat, euler, acc, facc, gyro, mag, temp, sw,  # type: ignore[arg-type]
-                   COORD_NAMES[coord], tuple(unknown), nbytes)  # fmt: skip
+                   COORD_NAMES[coord], tuple(unknown), nbytes, dq, dv)  # type: ignore[arg-type]  # fmt: skip
 
 
 # --- MTData2 fast path ------------------------------------------------------------------------------
@@ -428,10 +440,10 @@ def decode_mtdata2(payload: bytes | memoryview, nbytes: int = 0) -> MtData2 | No
 
 _SLOT = {XDI_PACKET_COUNTER: 0, XDI_SAMPLE_TIME_FINE: 1, XDI_SAMPLE_TIME_COARSE: 2, XDI_QUATERNION: 3,
          XDI_EULER_ANGLES: 4, XDI_ACCELERATION: 5, XDI_FREE_ACCELERATION: 6, XDI_RATE_OF_TURN: 7,
-         XDI_MAGNETIC_FIELD: 8, XDI_TEMPERATURE: 9, XDI_STATUS_WORD: 10}  # fmt: skip
+         XDI_MAGNETIC_FIELD: 8, XDI_TEMPERATURE: 9, XDI_STATUS_WORD: 10, XDI_DELTA_Q: 11, XDI_DELTA_V: 12}  # fmt: skip
 _INT_FMT = {XDI_PACKET_COUNTER: "H", XDI_SAMPLE_TIME_FINE: "I", XDI_SAMPLE_TIME_COARSE: "I", XDI_STATUS_WORD: "I"}
 _COUNT = {XDI_QUATERNION: 4, XDI_EULER_ANGLES: 3, XDI_ACCELERATION: 3, XDI_FREE_ACCELERATION: 3,
-          XDI_RATE_OF_TURN: 3, XDI_MAGNETIC_FIELD: 3, XDI_TEMPERATURE: 1}  # fmt: skip
+          XDI_RATE_OF_TURN: 3, XDI_MAGNETIC_FIELD: 3, XDI_TEMPERATURE: 1, XDI_DELTA_Q: 4, XDI_DELTA_V: 3}  # fmt: skip
 
 
 class _Layout:
@@ -452,10 +464,10 @@ class _Layout:
         v = self.st.unpack(payload)
         if self.hdr_get(v) != self.hdr_vals:
             return None
-        args: list[object] = [None] * 11
+        args: list[object] = [None] * 13
         for slot, a, b in self.fields:
             args[slot] = v[a] if b == a + 1 and slot in (0, 1, 2, 9, 10) else v[a:b]
-        return MtData2(*args, self.coord, self.unknown, nbytes)  # type: ignore[arg-type, call-arg]
+        return MtData2(*args[:11], self.coord, self.unknown, nbytes, *args[11:])  # type: ignore[arg-type, call-arg]
 
 
 def _compile_layout(payload: bytes) -> _Layout | None:

@@ -6,6 +6,8 @@ Two generations:
   SetOutputConfiguration (default: PacketCounter, SampleTimeFine, Quaternion, Acceleration,
   RateOfTurn, StatusWord at the sample rate), each at its configured frequency, in the precision
   (float32, fixed 12.20, fixed 16.32, float64) and coordinate system (ENU, NED, NWU) of its XDI.
+  DeltaQ / DeltaV are the unit's strapdown integration between consecutive samples (``_increments``:
+  the samples interpolated linearly, ``SDI_SUBSTEPS`` exact sub-steps), not our accumulator's formulas.
 - ``"legacy"`` (first-generation MTi, the paper's unit): MTData (0x32) per SetOutputMode /
   SetOutputSettings (default calibrated data + quaternion + sample counter); SetOutputConfiguration
   is answered with Error 0x42 code 4 (not implemented), as such a unit does.
@@ -23,6 +25,7 @@ Body FRD -> sensor axes (x fwd, y left, z up) and q_ned_from_body -> the XDI's f
 
 from __future__ import annotations
 
+import itertools
 import math
 import struct
 from collections.abc import Iterable, Iterator, Sequence
@@ -35,6 +38,8 @@ _S = math.sqrt(0.5)
 DEFAULT_ITEMS = [(0x1020, 0xFFFF), (0x1060, 0xFFFF), (0x2010, 0xFFFF), (0x4020, 0xFFFF), (0x8020, 0xFFFF),
                  (0xE020, 0xFFFF)]  # fmt: skip
 GRAVITY_MPS2 = 9.80665
+SDI_SUBSTEPS = 32  # sub-steps of the emulated strapdown integration per output interval (3.2 kHz at 100 Hz;
+# divided among the internal intervals when the samples are given at the unit's internal rate, sdi_factor)
 
 
 def frame(mid: int, payload: bytes = b"") -> bytes:
@@ -50,6 +55,21 @@ def _qmul(a: Sequence[float], b: Sequence[float]) -> tuple[float, float, float, 
     bw, bx, by, bz = b
     return (aw * bw - ax * bx - ay * by - az * bz, aw * bx + ax * bw + ay * bz - az * by,
             aw * by - ax * bz + ay * bw + az * bx, aw * bz + ax * by - ay * bx + az * bw)  # fmt: skip
+
+
+def _rotvec_quat(v: Sequence[float]) -> tuple[float, float, float, float]:
+    ang = math.sqrt(sum(c * c for c in v))
+    if ang < 1e-12:
+        return (1.0, 0.5 * v[0], 0.5 * v[1], 0.5 * v[2])
+    k = math.sin(0.5 * ang) / ang
+    return (math.cos(0.5 * ang), k * v[0], k * v[1], k * v[2])
+
+
+def _rotate(q: Sequence[float], v: Sequence[float]) -> tuple[float, float, float]:
+    """R(q) v for a unit quaternion (q ⊗ [0, v] ⊗ q*)."""
+    w, x, y, z = q
+    r = _qmul(_qmul((w, x, y, z), (0.0, v[0], v[1], v[2])), (w, -x, -y, -z))
+    return (r[1], r[2], r[3])
 
 
 def device_quaternion(q_ned_from_frd: Sequence[float], coord: int) -> tuple[float, float, float, float]:
@@ -88,10 +108,16 @@ class MtiEmulator(PtyEmulator):
 
     def __init__(self, imu: Sequence[ImuSample], ahrs: Sequence[AttitudeSample] | None = None, *,
                  generation: str = "mk4", stf0: int = 12_345_678, counter0: int = 65_000,
-                 status_word: int = 0x3 | 0x18, **kw: object) -> None:  # fmt: skip
+                 status_word: int = 0x3 | 0x18, sdi_factor: int = 1, **kw: object) -> None:  # fmt: skip
         if generation not in ("mk4", "legacy"):
             raise ValueError(f"generation must be 'mk4' or 'legacy', not {generation!r}")
-        self.imu = list(imu)
+        if sdi_factor < 1:
+            raise ValueError(f"sdi_factor must be >= 1, not {sdi_factor!r}")
+        # ``imu`` at the unit's internal rate, ``sdi_factor`` samples per output: every sdi_factor-th sample
+        # is sent (its rates instantaneous, as a unit's decimated output is), DeltaQ / DeltaV cover all of them
+        self.sdi_factor = int(sdi_factor)
+        self.internal = list(imu)
+        self.imu = self.internal[::self.sdi_factor]
         self.ahrs = list(ahrs) if ahrs is not None else []
         self.generation = generation
         self.stf0 = stf0
@@ -120,6 +146,7 @@ class MtiEmulator(PtyEmulator):
         j = 0
         q = (1.0, 0.0, 0.0, 0.0)
         t_first = self.imu[0].t_us if self.imu else 0
+        prev: ImuSample | None = None
         for k, s in enumerate(self.imu):
             while j < len(ahrs) and ahrs[j].t_us <= s.t_us:
                 q = tuple(float(x) for x in ahrs[j].q_ned_from_body_wxyz)  # type: ignore[assignment]
@@ -127,12 +154,55 @@ class MtiEmulator(PtyEmulator):
             stf = (self.stf0 + (s.t_us - t_first) // 100) & 0xFFFFFFFF
             counter = (self.counter0 + k) & 0xFFFF
             if self.generation == "mk4":
-                yield s.t_us, self._mtdata2(k, counter, stf, s, q)
+                yield s.t_us, self._mtdata2(k, counter, stf, s, q, prev)
             else:
                 yield s.t_us, self._mtdata(counter, s, q)
+            prev = s
 
-    def _mtdata2(self, k: int, counter: int, stf: int, s: ImuSample, q: Sequence[float]) -> bytes:
+    def _output_increments(self, k: int, prev: ImuSample | None, s: ImuSample) -> tuple[
+            tuple[float, ...], tuple[float, ...]]:  # fmt: skip
+        """DeltaQ / DeltaV of output sample k: its internal intervals composed (q ⊗ dq, dv + C(q) dv_i)."""
+        n = self.sdi_factor
+        if n == 1 or k == 0:
+            return self._increments(prev, s)
+        q: tuple[float, ...] = (1.0, 0.0, 0.0, 0.0)
+        dv = (0.0, 0.0, 0.0)
+        sub = self.internal[n * (k - 1): n * k + 1]
+        for a, b in itertools.pairwise(sub):
+            dq_i, dv_i = self._increments(a, b)
+            r = _rotate(q, dv_i)
+            dv = (dv[0] + r[0], dv[1] + r[1], dv[2] + r[2])
+            q = _qmul(q, dq_i)
+        return q, dv
+
+    def _increments(self, prev: ImuSample | None, s: ImuSample) -> tuple[tuple[float, ...], tuple[float, ...]]:
+        """DeltaQ / DeltaV (body FRD) over the interval ending at ``s``, as the unit's strapdown integration
+        makes them: rate and specific force interpolated linearly between the samples, integrated in
+        ``SDI_SUBSTEPS`` sub-steps (exact rotation per sub-step; dv in the interval's start frame)."""
+        if prev is None:
+            prev, h_s = s, 1.0 / self.rate_hz
+        else:
+            h_s = (s.t_us - prev.t_us) * 1e-6
+        w0, w1 = [float(v) for v in prev.gyro_body_radps], [float(v) for v in s.gyro_body_radps]
+        f0, f1 = [float(v) for v in prev.acc_body_mps2], [float(v) for v in s.acc_body_mps2]
+        n = max(2, SDI_SUBSTEPS // self.sdi_factor)  # samples given at the internal rate need fewer
+        h = h_s / n
+        q = (1.0, 0.0, 0.0, 0.0)
+        dv = [0.0, 0.0, 0.0]
+        for i in range(n):
+            u = (i + 0.5) / n
+            w = [a + (b - a) * u for a, b in zip(w0, w1, strict=True)]
+            f = [a + (b - a) * u for a, b in zip(f0, f1, strict=True)]
+            half = _rotvec_quat([0.5 * h * c for c in w])
+            rf = _rotate(_qmul(q, half), f)  # the specific force at the sub-step's middle, in the start frame
+            dv = [d + h * c for d, c in zip(dv, rf, strict=True)]
+            q = _qmul(q, _rotvec_quat([h * c for c in w]))
+        return q, tuple(dv)
+
+    def _mtdata2(self, k: int, counter: int, stf: int, s: ImuSample, q: Sequence[float],
+                 prev: ImuSample | None = None) -> bytes:  # fmt: skip
         out = bytearray()
+        inc: tuple[tuple[float, ...], tuple[float, ...]] | None = None
         for xdi, freq in self.items:
             if freq not in (0, 0xFFFF) and freq < self.rate_hz:
                 div = max(1, round(self.rate_hz / freq))
@@ -155,6 +225,11 @@ class MtiEmulator(PtyEmulator):
                 data = encode_reals(self._free_acc(s, q, coord), prec)
             elif kind == 0x8020:
                 data = encode_reals(device_vector(s.gyro_body_radps, coord), prec)
+            elif kind in (0x8030, 0x4010):  # DeltaQ, DeltaV
+                inc = inc or self._output_increments(k, prev, s)
+                dq, dv = inc
+                data = encode_reals((dq[0], *device_vector(dq[1:], coord)) if kind == 0x8030 else
+                                    device_vector(dv, coord), prec)  # fmt: skip
             elif kind == 0xC020:
                 data = encode_reals((0.4, 0.05, -0.8), prec)
             elif kind == 0x0810:

@@ -171,6 +171,8 @@ _packet = st.one_of(
     st.builds(lambda x, v: struct.pack(">HB3f", x, 12, *v), st.sampled_from([0x4020, 0x4030, 0x8020, 0xC020, 0x2030]),
               st.tuples(*[st.floats(-100, 100, width=32)] * 3)),
     st.builds(lambda v: struct.pack(">HB3i", 0x4021, 12, *v), st.tuples(*[st.integers(-2**31, 2**31 - 1)] * 3)),
+    st.builds(lambda q: struct.pack(">HB4f", 0x8030, 16, *q), st.tuples(*[st.floats(-1, 1, width=32)] * 4)),
+    st.builds(lambda v: struct.pack(">HB3d", 0x4013, 24, *v), st.tuples(*[st.floats(-10, 10)] * 3)),
     st.builds(lambda v: struct.pack(">HBI", 0xE020, 4, v), st.integers(0, 2**32 - 1)),
     st.builds(lambda b: struct.pack(">HB", 0x7777, len(b)) + b, st.binary(max_size=20)),
 )  # fmt: skip

@@ -145,6 +145,8 @@ class TestDirectImu:
         err = [math.hypot(m.x - fl.pos(m.usec)[0], m.y - fl.pos(m.usec)[1]) for m in last]
         assert max(err) < 1.5, err
         assert counters.get("handler_error", 0) == 0
-        # the MTi was configured for the service's configured rates (acceleration 0x4020, quaternion 0x2010)
+        # the MTi was configured for the service's configured rates (its own increments DeltaQ 0x8030 and
+        # DeltaV 0x4010 at the IMU rate, quaternion 0x2010), and the estimates above flew on those increments
         rates = dict(emu.items)
-        assert rates[0x4020] == 50 and rates[0x2010] == 25, emu.items
+        assert rates[0x8030] == 50 and rates[0x4010] == 50 and rates[0x2010] == 25, emu.items
+        assert 0x4020 not in rates and 0x8020 not in rates, emu.items

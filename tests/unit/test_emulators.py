@@ -20,8 +20,8 @@ import structlog
 
 from companion.drivers import open_source
 from companion.drivers.sources import SpecError, parse_spec
-from companion.drivers.timing import DeviceAttitudeSample, DeviceGnssSample, DeviceImuSample
-from estimator.types import AttitudeSample, FixType, GnssGeodetic, ImuSample
+from companion.drivers.timing import DeviceAttitudeSample, DeviceGnssSample, DeviceImuIncrement, DeviceImuSample
+from estimator.types import AttitudeSample, FixType, GnssGeodetic, ImuIncrement, ImuSample
 from sitl.emulators import MtiEmulator, NmeaEmulator, NovatelEmulator
 
 
@@ -72,14 +72,40 @@ def _same_q(a: np.ndarray, b: np.ndarray, tol: float = 1e-6) -> bool:
 class TestMti:
     """MTi emulator + MtiSource."""
 
-    def _check_values(self, got: list[Any], imu: list[ImuSample], att: list[AttitudeSample], counter0: int) -> None:
-        imus = [s for s in got if isinstance(s, DeviceImuSample)]
+    def _check_values(self, got: list[Any], imu: list[ImuSample], att: list[AttitudeSample], counter0: int,
+                      increments: bool = False) -> None:  # fmt: skip
+        kind = DeviceImuIncrement if increments else DeviceImuSample
+        if increments:  # what the unit streamed before SetOutputConfiguration took effect may be rates
+            first = next(i for i, s in enumerate(got) if isinstance(s, DeviceImuIncrement))
+            assert not any(isinstance(s, DeviceImuSample) for s in got[first:])
+        else:
+            assert not any(isinstance(s, DeviceImuIncrement) for s in got)
+        imus = [s for s in got if isinstance(s, kind)]
         atts = [s for s in got if isinstance(s, DeviceAttitudeSample)]
         assert len(imus) >= 30 and len(atts) >= 30
         for s in imus:
             k = (s.packet_counter - counter0) % 65536
-            np.testing.assert_allclose(s.acc_body_mps2, imu[k].acc_body_mps2, atol=2e-6)
-            np.testing.assert_allclose(s.gyro_body_radps, imu[k].gyro_body_radps, atol=2e-7)
+            if increments and k > 0:
+                # the unit's integration between samples k-1 and k (rates linear in between): the rotation is the
+                # mean rate's plus the coning of a linear rate, h^2/12 w0 x w1 (Savage 1998); the specific
+                # force's equivalent is the mean to second order in the rotation over the 10 ms
+                assert isinstance(s, ImuIncrement) and s.dt_us == 10_000
+                w0, w1 = imu[k - 1].gyro_body_radps, imu[k].gyro_body_radps
+                mean_w = 0.5 * (w0 + w1) + 1e-2 / 12.0 * np.cross(w0, w1)
+                np.testing.assert_allclose(s.gyro_body_radps, mean_w, atol=2e-7)
+                # the specific force in the interval's mid frame: its mean plus, to first order in the rotation,
+                # (1/h) [∫ θ(τ) × f(τ) dτ - ½ φ × ∫ f dτ] (a midpoint sum here, independent of the emulator's)
+                f0, f1 = imu[k - 1].acc_body_mps2, imu[k].acc_body_mps2
+                u = ((np.arange(64) + 0.5) / 64)[:, None]
+                f_u, theta_u = f0 + (f1 - f0) * u, 1e-2 * (w0 * u + (w1 - w0) * u**2 / 2)
+                phi = 1e-2 * 0.5 * (w0 + w1)
+                a_mid = f_u.mean(0) + np.cross(theta_u, f_u).mean(0) - 0.5 * np.cross(phi, f_u.mean(0))
+                np.testing.assert_allclose(s.acc_body_mps2, a_mid, atol=1e-5)
+                w_dt = np.asarray(s.gyro_body_radps) * 1e-2
+                np.testing.assert_allclose(np.asarray(s.dq_body_wxyz)[1:], 0.5 * w_dt, atol=1e-6)
+            elif not increments:
+                np.testing.assert_allclose(s.acc_body_mps2, imu[k].acc_body_mps2, atol=2e-6)
+                np.testing.assert_allclose(s.gyro_body_radps, imu[k].gyro_body_radps, atol=2e-7)
             assert isinstance(s, ImuSample)
         for a in atts:
             k = (a.packet_counter - counter0) % 65536
@@ -94,16 +120,38 @@ class TestMti:
         step_err = np.abs(np.diff(t) - np.diff(dev))
         assert np.median(step_err) < 100 and np.mean(step_err > 1000) < 0.05
 
-    def test_mk4_setup_and_values(self) -> None:
-        """GoToConfig, SetOutputConfiguration, GoToMeasurement are acknowledged; values round-trip."""
+    @pytest.mark.parametrize("output", ["increments", "rates"])
+    def test_mk4_setup_and_values(self, output: str) -> None:
+        """GoToConfig, SetOutputConfiguration (DeltaQ/DeltaV by default, Acceleration/RateOfTurn with
+        imu_output=rates), GoToMeasurement are acknowledged; values round-trip."""
         imu, att = imu_stream(120)
         with MtiEmulator(imu, att, counter0=65_500) as emu:
-            got, src = asyncio.run(collect(f"mti:{emu.path}:115200", lambda g: len(g) >= 120))
+            opt = "" if output == "increments" else ",imu_output=rates"
+            got, src = asyncio.run(collect(f"mti:{emu.path}:115200{opt}", lambda g: len(g) >= 120))
             assert emu.commands == [0x30, 0xC0, 0x10]
+            inertial = {x & 0xFFF0 for x, _ in emu.items} & {0x4010, 0x8030, 0x4020, 0x8020}
+        assert inertial == ({0x4010, 0x8030} if output == "increments" else {0x4020, 0x8020})
         assert src.configured and src.generation == "mk4"
-        self._check_values(got, imu, att, 65_500)
+        self._check_values(got, imu, att, 65_500, increments=output == "increments")
         c = src.counters
         assert c["checksum_errors"] == 0 and c["setup_timeouts"] == 0 and c["opens"] == 1
+        assert c["increments_invalid"] == 0 and (c["imu_increments"] > 0) == (output == "increments")
+
+    def test_bad_imu_output_option(self) -> None:
+        """GIVEN a typo in imu_output WHEN the source is built THEN a clear error names the choices."""
+        with pytest.raises(SpecError, match=r"imu_output.*increments, rates"):
+            open_source("mti:/dev/ttyUSB0,imu_output=rate", on_sample=lambda s: None)
+
+    def test_invalid_increments_counted(self) -> None:
+        """GIVEN a unit whose DeltaQ is not a rotation (a corrupted float that passed the checksum) WHEN
+        parsed THEN counted in increments_invalid and not emitted; the attitude still is."""
+        imu, att = imu_stream(60)
+        with MtiEmulator(imu, att, respond=False) as emu:
+            emu.items = [(0x1020, 0xFFFF), (0x1060, 0xFFFF), (0x2010, 0xFFFF), (0x8030, 0xFFFF), (0x4010, 0xFFFF)]
+            emu._increments = lambda prev, s: ((2.0, 0.0, 0.0, 0.0), (0.0, 0.0, -0.098))  # type: ignore[method-assign]
+            got, src = asyncio.run(collect(f"mti:{emu.path},setup=0", lambda g: len(g) >= 40))
+        assert src.counters["increments_invalid"] >= 40 and src.counters["imu_increments"] == 0
+        assert not any(isinstance(s, ImuSample) for s in got) and len(got) >= 40
 
     def test_legacy_unit(self) -> None:
         """A first-generation MTi refuses SetOutputConfiguration; the legacy set-up and MTData follow."""
@@ -124,15 +172,18 @@ class TestMti:
         assert any(e["event"] == "mti_no_ack" and e["log_level"] == "warning" for e in logs)
         self._check_values(got, imu, att, 65_000)
 
+    @pytest.mark.parametrize("increments", [False, True])
     @pytest.mark.parametrize("xdi_q", [0x2010, 0x2014, 0x2018, 0x2013])
-    def test_coordinate_systems_and_precision(self, xdi_q: int) -> None:
-        """Orientation sent in ENU, NED, NWU or float64 comes out as the same q_ned_from_body."""
+    def test_coordinate_systems_and_precision(self, xdi_q: int, increments: bool) -> None:
+        """Orientation and the inertial data (rates, or DeltaQ/DeltaV) sent in ENU, NED, NWU or float64 come
+        out as the same q_ned_from_body and body FRD samples."""
         imu, att = imu_stream(60)
+        xdis = (0x4010, 0x8030) if increments else (0x4020, 0x8020)
         with MtiEmulator(imu, att, respond=False) as emu:
             emu.items = [(0x1020, 0xFFFF), (0x1060, 0xFFFF), (xdi_q, 0xFFFF),
-                         (0x4020 | (xdi_q & 0xC), 0xFFFF), (0x8020 | (xdi_q & 0xC), 0xFFFF)]  # fmt: skip
+                         (xdis[0] | (xdi_q & 0xF), 0xFFFF), (xdis[1] | (xdi_q & 0xF), 0xFFFF)]  # fmt: skip
             got, _ = asyncio.run(collect(f"mti:{emu.path},setup=0", lambda g: len(g) >= 60))
-        self._check_values(got, imu, att, 65_000)
+        self._check_values(got, imu, att, 65_000, increments=increments)
 
     def test_garbage_and_corruption_are_counted(self) -> None:
         """Injected garbage and corrupted frames: every intact frame is still delivered."""
@@ -178,7 +229,7 @@ class TestMti:
             got, src = asyncio.run(asyncio.wait_for(scenario(emu), 10.0))
             assert emu.commands.count(0x30) == 2 and emu.stats["unplugs"] == 1
         assert src.counters["opens"] == 2 and src.configured
-        self._check_values(got, imu, att, 65_000)
+        self._check_values(got, imu, att, 65_000, increments=True)
 
 
 class TestNovatel:

@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+from collections.abc import Callable
 from pathlib import Path
 
 import numpy as np
@@ -14,9 +15,9 @@ from scipy.special import j1
 from estimator import model as M
 from estimator.filter import FilterConfig, NavFilter
 from estimator.geodesy import earth_rate_ned_radps, fix_from_geodetic
-from estimator.imu_deltas import DeltaAccumulator
+from estimator.imu_deltas import DeltaAccumulator, increment
 from estimator.quaternion import dcm_from_quat, quat_conj, quat_log, quat_multiply
-from estimator.types import FloatArray, GnssFix, ImuSample
+from estimator.types import FloatArray, GnssFix, ImuIncrement, ImuSample
 
 RATE_HZ = 400.0
 DT_US = 2_500
@@ -123,6 +124,106 @@ class TestSculling:
         assert err["increments_100hz"] < 1e-5
         assert err["samples_400hz"] > 1e-4
         assert err["samples_100hz"] > 1e-3
+
+
+class TestSensorIncrements:
+    """An IMU that integrates itself (an MTi's DeltaQ / DeltaV): the increments of the closed-form motions
+    above, each exact over its 400 Hz interval, composed into 100 Hz filter steps."""
+
+    @staticmethod
+    def _gauss_legendre(f: Callable[[float], FloatArray], a: float, b: float) -> FloatArray:
+        x, w = np.polynomial.legendre.leggauss(8)
+        mid, half = 0.5 * (a + b), 0.5 * (b - a)
+        out: FloatArray = half * np.sum([wi * f(mid + half * xi) for xi, wi in zip(x, w, strict=True)], axis=0)
+        return out
+
+    def test_coning_increments_compose_exactly(self) -> None:
+        """GIVEN the 2° 5 Hz cone's exact dq per 400 Hz interval (conj(q(t-dt)) ⊗ q(t)) WHEN composed into
+        100 Hz steps, or handed over one by one, and integrated by the filter model THEN the attitude after
+        10 s is the closed form within 1e-7° (the rate samples' increments: 1e-4°)."""
+        cone = TestConing()
+        n = int(cone.SECONDS * RATE_HZ)
+        incs: list[ImuSample] = [ImuSample(0, np.zeros(3), cone.w_true(0.0))]
+        for k in range(1, n + 1):
+            dq = quat_multiply(quat_conj(cone.q_true((k - 1) * DT_US * 1e-6)), cone.q_true(k * DT_US * 1e-6))
+            inc = increment(k * DT_US, DT_US, dq, (0.0, 0.0, 0.0))
+            assert inc is not None
+            incs.append(inc)
+        q0, q_end = cone.q_true(0.0), cone.q_true(cone.SECONDS)
+        err = {name: _angle_deg(q_end, quat_multiply(q0, _strapdown(ss, np.zeros(3))[M.QUAT]))
+               for name, ss in (("composed_100hz", _increments(incs)), ("one_by_one", incs))}
+        print(err)
+        assert err["composed_100hz"] < 1e-7
+        assert err["one_by_one"] < 1e-7
+
+    def test_sculling_increments_compose_exactly(self) -> None:
+        """GIVEN the sculling motion's exact dq and dv per 400 Hz interval (dv in the interval's start frame,
+        Gauss-Legendre) WHEN composed into 100 Hz steps THEN the velocity after 10 s is the closed form
+        (0, 0, A T J1(φ0)) within 1e-8 m/s."""
+        sc = TestSculling()
+        w, phi0, a = sc.OMEGA_RADPS, sc.PHI0_RAD, sc.A_MPS2
+        n = int(sc.SECONDS * RATE_HZ)
+        incs: list[ImuSample] = [ImuSample(0, np.zeros(3), np.array([phi0 * w, 0.0, 0.0]))]
+        for k in range(1, n + 1):
+            t0, t1 = (k - 1) * DT_US * 1e-6, k * DT_US * 1e-6
+            roll0 = phi0 * math.sin(w * t0)
+
+            def f_start(t: float, roll0: float = roll0) -> FloatArray:
+                d = phi0 * math.sin(w * t) - roll0  # the body's roll since the interval's start
+                return np.array([0.0, a * math.sin(w * t) * math.cos(d), a * math.sin(w * t) * math.sin(d)])
+
+            d1 = phi0 * math.sin(w * t1) - roll0
+            inc = increment(k * DT_US, DT_US, (math.cos(d1 / 2), math.sin(d1 / 2), 0.0, 0.0),
+                            self._gauss_legendre(f_start, t0, t1))
+            assert inc is not None
+            incs.append(inc)
+        v_true = np.array([0.0, 0.0, a * sc.SECONDS * float(j1(phi0))])
+        err = float(np.linalg.norm(_strapdown(_increments(incs), np.zeros(3))[M.VEL] - v_true))
+        print(err)
+        assert err < 1e-8
+
+    def test_a_lone_increment_is_its_equivalent_sample(self) -> None:
+        """GIVEN one increment WHEN the filter model holds its equivalent sample over the interval THEN the
+        attitude and velocity change are exactly dq and C(q_start) dv."""
+        dq = np.array([math.cos(0.05), math.sin(0.05) * 0.6, 0.0, math.sin(0.05) * 0.8])
+        dv = np.array([0.3, -0.2, -0.1])
+        inc = increment(10_000, 10_000, dq, dv)
+        assert inc is not None and isinstance(inc, ImuIncrement)
+        x = _strapdown([ImuSample(0, np.zeros(3), np.zeros(3)), inc], np.zeros(3))
+        np.testing.assert_allclose(x[M.QUAT], dq, atol=1e-12)
+        np.testing.assert_allclose(x[M.VEL], dv, atol=1e-12)
+
+    def test_mixed_step_composes_both(self) -> None:
+        """GIVEN a constant rotation fed as rate samples, then increments, then samples again, in one step
+        WHEN the step closes THEN its rotation is the rate times the step (the kinds compose)."""
+        w_radps = np.array([0.3, -0.2, 0.5])
+        acc = DeltaAccumulator(STEP_US)
+        acc.start(ImuSample(0, np.zeros(3), w_radps))
+        out = [acc.push(ImuSample(DT_US, np.zeros(3), w_radps))]
+        th = w_radps * DT_US * 1e-6
+        ang = float(np.linalg.norm(th))
+        dq = np.concatenate([[math.cos(ang / 2)], math.sin(ang / 2) * th / ang])
+        for k in (2, 3):
+            out.append(acc.push(increment(k * DT_US, DT_US, dq, np.zeros(3))))  # type: ignore[arg-type]
+        out.append(acc.push(ImuSample(4 * DT_US, np.zeros(3), w_radps)))
+        assert out[:3] == [None, None, None] and out[3] is not None
+        np.testing.assert_allclose(out[3].gyro_body_radps, w_radps, rtol=1e-9)
+
+    @pytest.mark.parametrize(("dq", "dv", "dt_us"), [
+        ((1.1, 0.0, 0.0, 0.0), (0.0, 0.0, 0.0), 2_500),  # not a unit quaternion
+        ((1.0, 0.0, 0.0, 0.0), (math.nan, 0.0, 0.0), 2_500),
+        ((1.0, 0.0, 0.0, 0.0), (0.0, 0.0, 0.0), 0),
+    ])
+    def test_invalid_increments_rejected(self, dq: tuple[float, ...], dv: tuple[float, ...], dt_us: int) -> None:
+        """GIVEN a dq that is not a rotation, a NaN dv or no interval WHEN made THEN None; pushed as an
+        ImuIncrement THEN rejected and counted, the step unchanged."""
+        assert increment(2_500, dt_us, dq, dv) is None
+        acc = DeltaAccumulator(STEP_US)
+        acc.start(ImuSample(0, np.zeros(3), np.zeros(3)))
+        acc.push(ImuSample(DT_US, np.zeros(3), np.zeros(3)))
+        bad = ImuIncrement(2 * DT_US, np.zeros(3), np.zeros(3), dt_us, dq, dv)  # type: ignore[arg-type]
+        assert acc.push(bad) is None
+        assert acc.rejected == 1 and acc.pending == 1 and "increment" in acc.last_rejection
 
 
 def _run_filter(imu: list[ImuSample], fixes: dict[int, GnssFix], via_accumulator: bool) -> NavFilter:
@@ -240,7 +341,7 @@ class TestHoles:
         assert acc.push(ss[6]) is ss[6]
 
 
-def _vibrating_400hz(seed: int) -> tuple[list[ImuSample], object]:
+def _vibrating_400hz(seed: int, rate_hz: float = RATE_HZ, seconds: float = 20.0) -> tuple[list[ImuSample], object]:
     """hover-jam15 at 400 Hz with the MTi model's rotor/engine vibration lines only (noise, biases, quantisation
     and the broadband part off, so that the aliasing is what is measured), Earth rate taken out with the truth."""
     from sitl.scenario import load_scenario
@@ -249,14 +350,14 @@ def _vibrating_400hz(seed: int) -> tuple[list[ImuSample], object]:
     sc = load_scenario("hover-jam15")
     vib = dataclasses.replace(sc.imu.vibration, broadband_acc_mps2_rthz=0.0, broadband_gyro_radps_rthz=0.0)
     imu_cfg = dataclasses.replace(
-        sc.imu, rate_hz=RATE_HZ, vibration=vib, acc_noise_density_mps2_rthz=0.0, acc_turn_on_bias_mps2=0.0,
+        sc.imu, rate_hz=rate_hz, vibration=vib, acc_noise_density_mps2_rthz=0.0, acc_turn_on_bias_mps2=0.0,
         acc_bias_rw_mps2_rts=0.0, acc_bias_instability_mps2=0.0, acc_quant_mps2=0.0,
         gyro_noise_density_radps_rthz=0.0, gyro_turn_on_bias_radps=0.0, gyro_bias_rw_radps_rts=0.0,
         gyro_bias_instability_radps=0.0, gyro_quant_radps=0.0)
     fl = simulate(dataclasses.replace(sc, imu=imu_cfg), seed=seed)
     tr = fl.truth
     w_ie = earth_rate_ned_radps(math.radians(sc.origin.lat_deg))
-    n = int(20 * RATE_HZ)
+    n = int(seconds * rate_hz)
     imu = [ImuSample(s.t_us, s.acc_body_mps2, s.gyro_body_radps - dcm_from_quat(tr.q_ned_from_body_wxyz[k]).T @ w_ie)
            for k, s in enumerate(fl.imu[:n])]
     return imu, fl
@@ -280,3 +381,52 @@ class TestVibrationAliasing:
             err[name] = float(np.linalg.norm(x[M.POS] - tr.pos_ned_m[k]))
         print(seed, err)
         assert err["increments_100hz"] < err["samples_100hz"]
+
+
+class TestMtiIncrementsOnTheWire:
+    """The paper's unit at its own internal rate: the simulator's MTi (vibration lines, no anti-alias filter)
+    sampled at 2 kHz inside the unit, sent at 100 Hz by the MTi emulator as MTData2 bytes, decoded by the
+    service's own MtiSource, and dead-reckoned by the filter model at 100 Hz."""
+
+    @staticmethod
+    def _decoded(imu: list[ImuSample], output: str, factor: int) -> list[ImuSample]:
+        import structlog
+
+        from companion.drivers.sources import MtiSource
+        from sitl.emulators import MtiEmulator
+
+        emu = MtiEmulator(imu, sdi_factor=factor)
+        try:
+            xdis = (0x8030, 0x4010) if output == "increments" else (0x8020, 0x4020)
+            emu.items = [(0x1020, 0xFFFF), (0x1060, 0xFFFF), (xdis[0] | 0x3, 0xFFFF), (xdis[1] | 0x3, 0xFFFF)]
+            got: list[ImuSample] = []
+            src = MtiSource("/dev/null", 921600, on_sample=got.append, log=structlog.get_logger("test"),
+                            options={"imu_hz": emu.rate_hz})
+            for t_us, data in emu.frames():
+                src._on_data(data, t_us + 1_000)
+            assert len(got) == len(emu.imu) and src.counters["increments_invalid"] == 0
+            off = got[-1].t_us - emu.imu[-1].t_us  # back onto the simulator's clock (a constant offset here)
+            return [dataclasses.replace(g, t_us=g.t_us - off) for g in got]
+        finally:
+            emu.close()
+
+    @pytest.mark.parametrize("seed", [1, 2])
+    def test_unit_increments_beat_its_decimated_rates(self, seed: int) -> None:
+        """GIVEN vibrating hover sampled at 2 kHz inside the unit WHEN sent at 100 Hz as DeltaQ/DeltaV and,
+        alternatively, as RateOfTurn/Acceleration (every 20th internal sample) THEN the increments dead-reckon
+        as well as every internal sample does (within 15 %), the rates at least 1.4x worse (measured: 3.5 and
+        6.9 cm against 3.7 cm, seed 1)."""
+        imu, fl = _vibrating_400hz(seed, rate_hz=2000.0, seconds=10.0)
+        tr = fl.truth  # type: ignore[attr-defined]
+        g = np.array([0.0, 0.0, float(fl.trajectory.g_ned_mps2[2])])  # type: ignore[attr-defined]
+        x0 = np.concatenate([tr.pos_ned_m[0], tr.vel_ned_mps[0], tr.q_ned_from_body_wxyz[0]])
+        err = {}
+        for output in ("increments", "rates", "internal"):
+            ss = imu if output == "internal" else self._decoded(imu, output, 20)
+            assert all(isinstance(x, ImuIncrement) == (output == "increments") for x in ss[1:])
+            x = _strapdown(ss if output == "internal" else _increments(ss), g, x0)
+            k = int(np.searchsorted(tr.t_us, ss[-1].t_us))
+            err[output] = float(np.linalg.norm(x[M.POS] - tr.pos_ned_m[k]))
+        print(seed, err)
+        assert err["increments"] < 1.15 * err["internal"]
+        assert err["rates"] > 1.4 * err["internal"]

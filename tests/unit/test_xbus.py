@@ -171,6 +171,22 @@ class TestPrecisions:
         assert m.quaternion_wxyz == q and m.coord == "ned"
 
 
+    @pytest.mark.parametrize("prec", [0, 3])
+    def test_delta_q_and_delta_v(self, prec: int) -> None:
+        """DeltaQ (0x8030) and DeltaV (0x4010), float32 and float64, by the general decoder and the
+        compiled-layout fast path alike (the second frame of a layout takes the fast path)."""
+        dq, dv = (0.9999995, 0.0005, -0.0003, 0.0008), (0.002, -0.001, -0.0981)
+        f = ">4f" if prec == 0 else ">4d"
+        g = ">3f" if prec == 0 else ">3d"
+        payload = (struct.pack(">HBH", 0x1020, 2, 7) + struct.pack(">HB", 0x8030 | prec, struct.calcsize(f)) +
+                   struct.pack(f, *dq) + struct.pack(">HB", 0x4010 | prec, struct.calcsize(g)) + struct.pack(g, *dv))
+        tol = 1e-7 if prec == 0 else 0.0
+        for m in (xbus.decode_mtdata2(payload), xbus.decode_mtdata2_fast(payload), xbus.decode_mtdata2_fast(payload)):
+            assert m is not None and m.packet_counter == 7
+            assert m.delta_q_wxyz == pytest.approx(dq, abs=tol) and m.delta_v_mps == pytest.approx(dv, abs=tol)
+            assert m.acc_mps2 is None and m.gyro_radps is None and m.unknown_xdis == ()
+
+
 class TestLegacy:
     """Legacy MTData (first-generation MTi) decoding per output mode/settings."""
 
