@@ -18,7 +18,6 @@ from __future__ import annotations
 
 import dataclasses
 import math
-from collections import deque
 from dataclasses import dataclass
 from typing import cast
 
@@ -250,6 +249,53 @@ _UNKNOWN_VEL_VAR = 1.0e4  # (100 m/s)^2: the variance of a velocity component th
 _DV_HIST_LEN = 1024  # IMU steps of velocity history kept for the GNSS velocity latency (2.5 s at 400 Hz)
 
 
+class _DvHistory:
+    """(t_us, cumulative predicted velocity change) of the last ``n`` filter steps, in a ring of numpy arrays:
+    one append per predict costs two stores, and the latency search reads the history as arrays without
+    rebuilding them from a list of tuples (which cost 0.3 ms a fix with 1024 entries)."""
+
+    __slots__ = ("_c", "_len", "_next", "_t")
+
+    def __init__(self, n: int) -> None:
+        self._t = np.zeros(n)
+        self._c = np.zeros((n, 3))
+        self._next = 0
+        self._len = 0
+
+    def __len__(self) -> int:
+        return self._len
+
+    def clear(self) -> None:
+        self._next = self._len = 0
+
+    def append(self, t_us: int, cum: FloatArray) -> None:
+        i = self._next
+        self._t[i] = t_us
+        self._c[i] = cum
+        n = self._t.size
+        self._next = (i + 1) % n
+        self._len = min(self._len + 1, n)
+
+    def last(self) -> FloatArray:
+        out: FloatArray = self._c[self._next - 1]
+        return out
+
+    def first_t(self) -> float:
+        return float(self._t[(self._next - self._len) % self._t.size])
+
+    def last_t(self) -> float:
+        return float(self._t[self._next - 1])
+
+    def arrays(self) -> tuple[FloatArray, FloatArray]:
+        """(times (n,), cumulative changes (n, 3)), oldest first (views while the ring has not wrapped)."""
+        n, k = self._t.size, self._len
+        start = (self._next - k) % n
+        if start + k <= n:
+            return self._t[start:start + k], self._c[start:start + k]
+        return (np.concatenate([self._t[start:], self._t[:self._next]]),
+                np.concatenate([self._c[start:], self._c[:self._next]]))
+
+
 class NavFilter:
     """The navigation UKF. One instance per vehicle; not thread-safe; no clock, no I/O."""
 
@@ -270,7 +316,7 @@ class NavFilter:
         self._gyro_raw = np.zeros(3)
         # (t_us, cumulative predicted velocity change) of the last second: v(t) - v(t - latency) for a
         # late GNSS velocity, from the prediction alone (see _dv_over)
-        self._dv_hist: deque[tuple[int, FloatArray]] = deque(maxlen=_DV_HIST_LEN)
+        self._dv_hist = _DvHistory(_DV_HIST_LEN)
         self._Q_base = np.zeros((n, n))
         self._Q_base_att = np.zeros((n, n))
         self._q_att = 0.0
@@ -684,8 +730,8 @@ class NavFilter:
                 P_new = P_new + self._gap_Q(x_new[M.QUAT], dt - nom)
         elif nom == 0.0 or dt < 1.8 * nom:
             self._dt_nominal = dt if nom == 0.0 else 0.95 * nom + 0.05 * dt
-        cum = self._dv_hist[-1][1] if self._dv_hist else np.zeros(3)
-        self._dv_hist.append((int(imu.t_us), cum + (x_new[M.VEL] - x[M.VEL])))
+        h = self._dv_hist
+        h.append(int(imu.t_us), (h.last() if len(h) else 0.0) + (x_new[M.VEL] - x[M.VEL]))
         self._x, self._P = x_new, P_new
         self._t_us = int(imu.t_us)
         self._gyro_raw = gyro
@@ -932,20 +978,16 @@ class NavFilter:
         h = self._dv_hist
         if len(h) < 2:
             return None
-        t_back = h[-1][0] - int(latency_s * 1e6)
-        if t_back < h[0][0]:
+        t_back = h.last_t() - int(latency_s * 1e6)
+        if t_back < h.first_t():
             return None
         # the newest entry at or before t_back, linearly interpolated to it
-        lo, hi = 0, len(h) - 1
-        while hi - lo > 1:
-            mid = (lo + hi) // 2
-            if h[mid][0] <= t_back:
-                lo = mid
-            else:
-                hi = mid
-        (t0, c0), (t1, c1) = h[lo], h[hi]
+        ts, cs = h.arrays()
+        lo = min(max(int(np.searchsorted(ts, t_back, side="right")) - 1, 0), len(ts) - 2)
+        t0, t1 = float(ts[lo]), float(ts[lo + 1])
+        c0, c1 = cs[lo], cs[lo + 1]
         w = 0.0 if t1 == t0 else min(max((t_back - t0) / (t1 - t0), 0.0), 1.0)
-        out: FloatArray = h[-1][1] - (c0 + w * (c1 - c0))
+        out: FloatArray = cs[-1] - (c0 + w * (c1 - c0))
         return out
 
     def cum_dv_at(self, times_us: FloatArray) -> FloatArray | None:
@@ -958,10 +1000,9 @@ class NavFilter:
         if len(h) < 2:
             return None
         t = np.asarray(times_us, dtype=np.float64).reshape(-1)
-        if t.size == 0 or float(t.min()) < h[0][0] or float(t.max()) > h[-1][0]:
+        if t.size == 0 or float(t.min()) < h.first_t() or float(t.max()) > h.last_t():
             return None
-        ts = np.fromiter((e[0] for e in h), dtype=np.float64, count=len(h))
-        cs = np.array([e[1] for e in h])
+        ts, cs = h.arrays()
         out: FloatArray = np.column_stack([np.interp(t, ts, cs[:, k]) for k in range(3)])
         return out
 

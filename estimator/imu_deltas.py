@@ -356,15 +356,18 @@ def _floats(s: ImuSample) -> tuple[tuple[float, float, float] | None, tuple[floa
 
 
 def _rotate(v: FloatArray, theta: FloatArray) -> FloatArray:
-    """exp(θ×) v: Rodrigues' formula (v rotated by the rotation vector θ)."""
-    ang = math.sqrt(float(theta @ theta))
+    """exp(θ×) v: Rodrigues' formula (v rotated by the rotation vector θ), in floats (it runs once per filter
+    step: numpy's cross product of two 3-vectors costs more than the whole formula written out)."""
+    vx, vy, vz = float(v[0]), float(v[1]), float(v[2])
+    tx, ty, tz = float(theta[0]), float(theta[1]), float(theta[2])
+    ang = math.sqrt(tx * tx + ty * ty + tz * tz)
     if ang < 1e-12:
-        out: FloatArray = v + np.cross(theta, v)
-        return out
-    k = theta / ang
+        return np.array([vx + ty * vz - tz * vy, vy + tz * vx - tx * vz, vz + tx * vy - ty * vx])
+    kx, ky, kz = tx / ang, ty / ang, tz / ang
     c, s = math.cos(ang), math.sin(ang)
-    out = v * c + np.cross(k, v) * s + k * (float(k @ v) * (1.0 - c))
-    return out
+    kv = (kx * vx + ky * vy + kz * vz) * (1.0 - c)
+    return np.array([vx * c + (ky * vz - kz * vy) * s + kx * kv, vy * c + (kz * vx - kx * vz) * s + ky * kv,
+                     vz * c + (kx * vy - ky * vx) * s + kz * kv])  # fmt: skip
 
 
 _Vec = tuple[float, float, float]
