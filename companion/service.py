@@ -63,8 +63,9 @@ from typing import Any
 import numpy as np
 from pymavlink.dialects.v20 import ardupilotmega as mav2
 
-from companion.access import RefusalNotices, refusal
+from companion.commands import SourceSetCommander
 from companion.config import Config, Value
+from companion.groundstation import GroundStationPart
 from companion.mavio import (
     ATT_TYPES,
     GPS_TYPES,
@@ -83,9 +84,9 @@ from companion.mavio import (
 )
 from companion.notify import CoreMode
 from companion.outage import Health, OutageConfig, OutageDetector, Transition, is_zero_fix, quality_failures
-from companion.params import ParamServer, ParamValue
 from companion.recorder import SERIAL_DEVICE
 from companion.safety import DR_TURN_DEG, HeadingSpan, SafetyConfig, SafetyNet
+from companion.streams import StreamRequests
 from companion.timebase import TimeMapper, UnixMapper
 from estimator.adaptive import AccelNoiseAdapter, NoiseAdapterConfig
 from estimator.filter import FilterConfig, FilterFault, NavFilter
@@ -198,9 +199,11 @@ class Core:
         self._emit = emit
         self.notifier = notifier
         self.counters: Counter[str] = Counter()
-        self.params = ParamServer(cfg, check=self._param_safe)
-        self.refusal_notices = RefusalNotices()  # security.param_sysids refusals: which are logged and said
         self.enc = Encoder(int(cfg["mavlink.sysid"]) or 1, int(cfg["mavlink.compid"]))
+        # what a ground station may ask of the companion itself: parameters, commands, FTP (the sysid policy)
+        self.gcs = GroundStationPart(cfg, self.enc, emit=self.emit, text=self.text, reject=self.reject, log=log,
+                                     counters=self.counters, param_check=self._param_safe,
+                                     host_us=lambda: self.host_us, autopilot_sysid=lambda: self.ap_sysid)
         # autopilot identity
         self.ap_sysid: int | None = int(cfg["mavlink.sysid"]) or None
         self.ap_compid = int(cfg["mavlink.autopilot_compid"])
@@ -280,14 +283,14 @@ class Core:
         # each other (the position moved as the previous fix's velocity says); a jammer's do not
         self._consistent_since_us: int | None = None
         self._prev_good_fix: GnssFix | None = None
-        self._ekf_want: int | None = None
-        self._ekf_acked: int | None = None
-        self._ekf_pending: _SourceSetCommand | None = None
+        self.source_set = SourceSetCommander(
+            encode=self._source_set_command, send=lambda m: self.emit("autopilot", m), text=self.text,
+            log=self.log, counters=self.counters, retries=lambda: int(self.cfg["ekf_source.retries"]),
+            ack_timeout_us=lambda: int(self.cfg["ekf_source.ack_timeout_s"] * 1e6))
         self._switch_back_due_us: int | None = None
         # liveness (host time)
-        self.seen_host_us: dict[str, int] = {}
-        self._requested_host_us: dict[str, int] = {}
-        self._request_backoff_us: dict[str, int] = {}
+        self.streams = StreamRequests(cfg, self.enc, emit=self.emit, log=log, counters=self.counters)
+        self.seen_host_us = self.streams.seen_host_us  # when each message kind was last received (host µs)
         self._next_hb_us = 0
         self._next_diag_us = 0
         self._next_timesync_us = 0
@@ -643,10 +646,11 @@ class Core:
         independent measurement closes a loop that let a drift feed itself (docs/estimator.md, "The
         attitude input in the closed loop"). PX4 is not handled here yet (EKF2 fuses our estimate
         beside GNSS all the time)."""
-        if self.ap_kind != "ardupilot" or self._ekf_want is None:
+        ss = self.source_set
+        if self.ap_kind != "ardupilot" or ss.wanted is None:
             return False
         normal = int(self.cfg["ekf_source.normal_set"])
-        return self._ekf_want != normal or self._ekf_acked != normal
+        return ss.wanted != normal or ss.acked != normal
 
     def _on_attitude(self, att: AttitudeSample, from_autopilot: bool = False) -> None:
         if self.last_att is not None and att.t_us <= self.last_att.t_us:
@@ -1132,11 +1136,8 @@ class Core:
         self.origin = None
         self.detector.restart()
         self.mapper.reset()
-        self._ekf_want = self._ekf_acked = None
-        self._ekf_pending = None
-        self.seen_host_us.clear()
-        self._requested_host_us.clear()
-        self._request_backoff_us.clear()
+        self.source_set.forget()
+        self.streams.forget()
 
     # -------------------------------------------------------------------- health transitions
     def _transition(self, tr: Transition) -> None:
@@ -1231,22 +1232,13 @@ class Core:
     def _ekf_source(self, wanted: int, why: str) -> None:
         if self.ap_sysid is None:
             return
-        if self._ekf_want == wanted and (self._ekf_pending is not None or self._ekf_acked == wanted):
-            return
-        self._ekf_want = wanted
-        self._ekf_pending = _SourceSetCommand(wanted, why)
-        self._send_ekf_source(self.host_us)
+        self.source_set.request(wanted, why, self.host_us)
 
-    def _send_ekf_source(self, host_us: int) -> None:
-        p = self._ekf_pending
-        if p is None or self.ap_sysid is None:
-            return
-        msg = self.enc.command_long(self.ap_sysid, self.ap_compid, mav2.MAV_CMD_SET_EKF_SOURCE_SET,
-                                    min(p.attempts, 255), float(p.source_set))
-        p.sent_us = host_us
-        p.attempts += 1
-        self.log.info("ekf_source_set", set=p.source_set, attempt=p.attempts, reason=p.why)
-        self.emit("autopilot", msg)
+    def _source_set_command(self, attempt: int, source_set: float) -> Any:
+        if self.ap_sysid is None:
+            return None
+        return self.enc.command_long(self.ap_sysid, self.ap_compid, mav2.MAV_CMD_SET_EKF_SOURCE_SET,
+                                     attempt, source_set)
 
     def _on_command_ack(self, msg: Any) -> None:
         ts, tc = int(getattr(msg, "target_system", 0)), int(getattr(msg, "target_component", 0))
@@ -1256,35 +1248,8 @@ class Core:
             if msg.result != mav2.MAV_RESULT_ACCEPTED:
                 self.reject("command_refused", command=int(msg.command), result=int(msg.result))
             return
-        if msg.command != mav2.MAV_CMD_SET_EKF_SOURCE_SET or self._ekf_pending is None:
-            return
-        p = self._ekf_pending
-        if msg.result == mav2.MAV_RESULT_ACCEPTED:
-            self._ekf_acked = p.source_set
-            self._ekf_pending = None
-            self.log.info("ekf_source_set_ack", set=p.source_set)
-            self.text("notice", f"Nav: EKF source set {p.source_set} ({p.why})")
-        elif msg.result != mav2.MAV_RESULT_IN_PROGRESS:
-            self.log.warning("ekf_source_set_refused", set=p.source_set, result=int(msg.result))
-            p.sent_us = 0 if p.attempts <= int(self.cfg["ekf_source.retries"]) else p.sent_us
-            if p.attempts > int(self.cfg["ekf_source.retries"]):
-                self._ekf_give_up(p, f"refused ({int(msg.result)})")
-
-    def _ekf_give_up(self, p: _SourceSetCommand, why: str) -> None:
-        self._ekf_pending = None
-        self.counters["ekf_source_failed"] += 1
-        self.text("error", f"Nav: EKF source set {p.source_set} not acknowledged: {why}")
-
-    def _ekf_retry(self, host_us: int) -> None:
-        p = self._ekf_pending
-        if p is None:
-            return
-        if host_us - p.sent_us < int(self.cfg["ekf_source.ack_timeout_s"] * 1e6):
-            return
-        if p.attempts > int(self.cfg["ekf_source.retries"]):
-            self._ekf_give_up(p, f"no COMMAND_ACK after {p.attempts} attempts")
-            return
-        self._send_ekf_source(host_us)
+        if msg.command == mav2.MAV_CMD_SET_EKF_SOURCE_SET:
+            self.source_set.on_ack(msg)
 
     # -------------------------------------------------------------------- outputs
     def _watchdog(self, host_us: int) -> None:
@@ -1409,7 +1374,7 @@ class Core:
             self._request_streams(host_us, force=True)
         if not self.imu_alive and not self.input_stalled(host_us):
             self._watchdog(host_us)
-        self._ekf_retry(host_us)
+        self.source_set.retry(host_us)
         if self.ap_sysid is not None:
             self._request_streams(host_us)
             if self.origin is None and (self._origin_req_host_us is None or host_us - self._origin_req_host_us > 2e6):
@@ -1465,38 +1430,13 @@ class Core:
     def _request_streams(self, host_us: int, force: bool = False) -> None:
         if not self.cfg["inputs.request_streams"] or self.ap_sysid is None:
             return
-        wanted: list[tuple[str, tuple[str, ...], float]] = []
-        if not self.direct_imu:
-            imu = self.cfg["inputs.imu_message"]
-            att = self.cfg["inputs.attitude_message"]
-            pref = self._imu_preference()
-            # "auto": any IMU message flowing will do, except on PX4, whose default HIGHRES_IMU stream must not
-            # stand in for the raw SCALED_IMU (Core._imu_preference)
-            family: tuple[str, ...] = (pref[0],) if self.ap_kind == "px4" else IMU_TYPES
-            wanted.append((pref[0] if imu == "auto" else imu, family if imu == "auto" else (imu,),
-                           float(self.cfg["inputs.imu_rate_hz"])))
-            wanted.append(("ATTITUDE_QUATERNION" if att == "auto" else att, ATT_TYPES if att == "auto" else (att,),
-                           float(self.cfg["inputs.attitude_rate_hz"])))
-        if not self.direct_gps:
-            gps = "GPS_RAW_INT" if int(self.cfg["inputs.gps_instance"]) == 1 else "GPS2_RAW"
-            wanted.append((gps, (gps,), float(self.cfg["inputs.gps_rate_hz"])))
-        wanted.append(("SYSTEM_TIME", ("SYSTEM_TIME",), 1.0))
-        timeout_us = int(self.cfg["inputs.stream_timeout_s"] * 1e6)
-        for name, family, rate in wanted:
-            seen = max((self.seen_host_us.get(k, -(1 << 62)) for k in family), default=-(1 << 62))
-            last_req = self._requested_host_us.get(name)
-            if host_us - seen <= timeout_us:
-                self._request_backoff_us.pop(name, None)  # flowing: the next silence is asked about promptly
-                if not (force and last_req is None):
-                    continue
-            elif last_req is not None and host_us - last_req < self._request_backoff_us.get(name, timeout_us):
-                continue  # silent, but asked recently: ask again with backoff (2x, up to 30 s)
-            self._requested_host_us[name] = host_us
-            if last_req is not None:
-                self._request_backoff_us[name] = min(2 * self._request_backoff_us.get(name, timeout_us), 30_000_000)
-                self.counters["stream_rerequest"] += 1
-                self.log.info("stream_request", message=name, rate_hz=rate)
-            self.emit("autopilot", self.enc.set_message_interval(self.ap_sysid, self.ap_compid, MSG_ID[name], rate))
+        pref = self._imu_preference()
+        # "auto": any IMU message flowing will do, except on PX4, whose default HIGHRES_IMU stream must not
+        # stand in for the raw SCALED_IMU (Core._imu_preference)
+        family: tuple[str, ...] = (pref[0],) if self.ap_kind == "px4" else IMU_TYPES
+        wanted = self.streams.wanted(imu_preference=pref, imu_family=family, direct_imu=self.direct_imu,
+                                     direct_gps=self.direct_gps)
+        self.streams.request(host_us, (self.ap_sysid, self.ap_compid), wanted, force=force)
 
     # -------------------------------------------------------------------- TIMESYNC, params, commands to us
     def expect_timesync_answer(self, ts1: int) -> None:
@@ -1519,35 +1459,6 @@ class Core:
         elif int(msg.ts1) in self._timesync_sent:
             self.mapper.observe_timesync(int(msg.ts1), int(msg.tc1), host_us * 1000)
 
-    def addressed_to_us(self, msg: Any) -> tuple[bool, bool]:
-        """(for us, broadcast) from the message's target fields."""
-        ts = getattr(msg, "target_system", None)
-        tc = getattr(msg, "target_component", None)
-        if ts is None:
-            return False, True
-        mine_sys = ts in (0, self.enc.sysid)
-        if not mine_sys:
-            return False, False
-        if tc is None or tc == 0:
-            return True, True
-        return tc == self.enc.compid, False
-
-    def _refusal(self, msg: Any, link: str) -> str:
-        """security.param_sysids, by link and system id (companion.access): "" or why the sender may not
-        set parameters or command the companion."""
-        return refusal(str(self.cfg["security.param_sysids"]), link, msg.get_srcSystem(), self.ap_sysid)
-
-    def _refuse_sender(self, kind: str, what: str, msg: Any, link: str, why: str) -> None:
-        """Count a refused sender; log it (sender and link) and say it in a STATUSTEXT when
-        companion.access.RefusalNotices says so (not every message of a flood)."""
-        reason = f"{kind.lower()}_sysid_refused"
-        self.counters[reason] += 1
-        sysid, compid = msg.get_srcSystem(), msg.get_srcComponent()
-        if self.refusal_notices.due((link, sysid, compid), self.host_us):
-            self.log.warning("change_refused", message=kind, what=what, sysid=sysid, compid=compid, link=link,
-                             why=why, count=self.counters[reason])
-            self.text("warning", f"Nav: {what}: refused, {why}")
-
     def _param_safe(self, path: str, value: Value) -> str:
         """"" if the filter would accept the configuration with ``path = value``, else why not."""
         if path.startswith("faults."):
@@ -1563,83 +1474,10 @@ class Core:
         return ""
 
     def _on_service_message(self, msg: Any, host_us: int, link: str) -> None:
-        kind = msg.get_type()
-        if kind == "TIMESYNC":
+        if msg.get_type() == "TIMESYNC":
             self._on_timesync(msg, host_us, link)
             return
-        if kind not in ("PARAM_REQUEST_LIST", "PARAM_REQUEST_READ", "PARAM_SET", "COMMAND_LONG",
-                        "FILE_TRANSFER_PROTOCOL"):
-            return
-        mine, _bcast = self.addressed_to_us(msg)
-        if not mine:
-            return
-        sender = {"sysid": msg.get_srcSystem(), "compid": msg.get_srcComponent(), "link": link}
-        if kind == "PARAM_REQUEST_LIST":
-            for one in self.params.all():
-                self.emit(link, self.enc.param_value(one.param_id, one.value, one.param_type, one.count, one.index))
-        elif kind == "PARAM_REQUEST_READ":
-            pv: ParamValue | None = self.params.read(msg.param_id, int(msg.param_index))
-            if pv is None:
-                self.reject("param_unknown", param=msg.param_id)
-                return
-            self.emit(link, self.enc.param_value(pv.param_id, pv.value, pv.param_type, pv.count, pv.index))
-        elif kind == "PARAM_SET" and (denied := self._refusal(msg, link)):
-            # security.param_sysids: the value stays, the sender is told (PARAM_VALUE + STATUSTEXT)
-            pv = self.params.read(msg.param_id, -1)
-            self._refuse_sender(kind, str(msg.param_id).rstrip("\x00")[:16], msg, link, denied)
-            if pv is not None:
-                self.emit(link, self.enc.param_value(pv.param_id, pv.value, pv.param_type, pv.count, pv.index))
-        elif kind == "PARAM_SET":
-            pv, why = self.params.set(msg.param_id, float(msg.param_value))
-            pid = str(msg.param_id).rstrip("\x00")[:16]
-            if why:
-                self.log.warning("param_set_refused", param=pid, value=float(msg.param_value), why=why, **sender)
-                self.text("warning", f"Nav: {why}"[:200])
-            if pv is None:
-                return
-            if not why:
-                self.log.info("param_set", param=pid, value=pv.value, **sender)
-                by = f"{sender['sysid']}/{sender['compid']} ({link})"
-                self.text("info", f"Nav: {pv.param_id} set to {pv.value:g} by {by}")
-            self.emit("all", self.enc.param_value(pv.param_id, pv.value, pv.param_type, pv.count, pv.index))
-        elif kind == "FILE_TRANSFER_PROTOCOL" and msg.target_component == self.enc.compid:
-            self._on_ftp(msg, link, sender)
-        elif kind == "COMMAND_LONG" and msg.target_component == self.enc.compid:
-            # commands addressed to the companion itself: acknowledge what we support
-            result = mav2.MAV_RESULT_UNSUPPORTED
-            if denied := self._refusal(msg, link):
-                self._refuse_sender(kind, f"command {int(msg.command)}", msg, link, denied)
-                result = mav2.MAV_RESULT_DENIED
-            elif msg.command == mav2.MAV_CMD_REQUEST_MESSAGE and int(msg.param1) == mav2.MAVLINK_MSG_ID_HEARTBEAT:
-                self.emit(link, self.enc.heartbeat())
-                result = mav2.MAV_RESULT_ACCEPTED
-            self.emit(link, self.enc.command_ack(msg.command, result, msg.get_srcSystem(), msg.get_srcComponent()))
-
-    def _on_ftp(self, msg: Any, link: str, sender: dict[str, Any]) -> None:
-        """MAVLink FTP to the companion: nothing is served, every request is answered at once (companion.ftp),
-        so that a ground station falls back to PARAM_REQUEST_LIST without its time-out."""
-        from companion import ftp
-
-        answer = ftp.reply(msg.payload)
-        if answer is None:
-            return
-        payload, opcode, error = answer
-        self.counters["ftp_answered"] += 1
-        n = self.counters["ftp_answered"]
-        if n == 1 or math.log10(n).is_integer():
-            self.log.info("ftp_answered", count=n, request=int(bytes(msg.payload)[3]), path=ftp.path_of(msg.payload),
-                          reply="ACK" if opcode == ftp.ACK else "NAK", error=error, **sender)
-        self.emit(link, self.enc.ftp(msg.get_srcSystem(), msg.get_srcComponent(), payload))
-
-
-@dataclasses.dataclass(slots=True)
-class _SourceSetCommand:
-    """MAV_CMD_SET_EKF_SOURCE_SET awaiting its COMMAND_ACK (sent, retried until accepted or given up)."""
-
-    source_set: int  # param1: 1 = GNSS, 2 = the companion (ekf_source.normal_set / outage_set)
-    why: str
-    attempts: int = 0
-    sent_us: int = 0  # host time of the last send (0: due now)
+        self.gcs.on_message(msg, link)
 
 
 def _zero_fix(g: GnssGeodetic) -> bool:
@@ -1779,7 +1617,7 @@ class Service:
         if target is None:
             return
         if origin == "gcs":
-            mine, bcast = self.core.addressed_to_us(m)
+            mine, bcast = self.core.gcs.addressed_to_us(m)
             if mine and not bcast:
                 return
             self._send(target, m.get_msgbuf())

@@ -82,7 +82,8 @@ class TestMti:
             assert not any(isinstance(s, DeviceImuIncrement) for s in got)
         imus = [s for s in got if isinstance(s, kind)]
         atts = [s for s in got if isinstance(s, DeviceAttitudeSample)]
-        assert len(imus) >= 30 and len(atts) >= 30
+        # (with increments, the first frame or two may still be the unit's stored rates: counted above, not here)
+        assert len(imus) >= (27 if increments else 30) and len(atts) >= 30
         for s in imus:
             k = (s.packet_counter - counter0) % 65536
             if increments and k > 0:
@@ -146,9 +147,10 @@ class TestMti:
         """GIVEN a unit whose DeltaQ is not a rotation (a corrupted float that passed the checksum) WHEN
         parsed THEN counted in increments_invalid and not emitted; the attitude still is."""
         imu, att = imu_stream(60)
-        with MtiEmulator(imu, att, respond=False) as emu:
-            emu.items = [(0x1020, 0xFFFF), (0x1060, 0xFFFF), (0x2010, 0xFFFF), (0x8030, 0xFFFF), (0x4010, 0xFFFF)]
-            emu._increments = lambda prev, s: ((2.0, 0.0, 0.0, 0.0), (0.0, 0.0, -0.098))  # type: ignore[method-assign]
+        emu = MtiEmulator(imu, att, respond=False)
+        emu.items = [(0x1020, 0xFFFF), (0x1060, 0xFFFF), (0x2010, 0xFFFF), (0x8030, 0xFFFF), (0x4010, 0xFFFF)]
+        emu._increments = lambda prev, s: ((2.0, 0.0, 0.0, 0.0), (0.0, 0.0, -0.098))  # type: ignore[method-assign]
+        with emu:  # streams from here, already with these items
             got, src = asyncio.run(collect(f"mti:{emu.path},setup=0", lambda g: len(g) >= 40))
         assert src.counters["increments_invalid"] >= 40 and src.counters["imu_increments"] == 0
         assert not any(isinstance(s, ImuSample) for s in got) and len(got) >= 40
@@ -179,9 +181,10 @@ class TestMti:
         out as the same q_ned_from_body and body FRD samples."""
         imu, att = imu_stream(60)
         xdis = (0x4010, 0x8030) if increments else (0x4020, 0x8020)
-        with MtiEmulator(imu, att, respond=False) as emu:
-            emu.items = [(0x1020, 0xFFFF), (0x1060, 0xFFFF), (xdi_q, 0xFFFF),
-                         (xdis[0] | (xdi_q & 0xF), 0xFFFF), (xdis[1] | (xdi_q & 0xF), 0xFFFF)]  # fmt: skip
+        emu = MtiEmulator(imu, att, respond=False)
+        emu.items = [(0x1020, 0xFFFF), (0x1060, 0xFFFF), (xdi_q, 0xFFFF),
+                     (xdis[0] | (xdi_q & 0xF), 0xFFFF), (xdis[1] | (xdi_q & 0xF), 0xFFFF)]  # fmt: skip
+        with emu:  # streams from here, already with these items
             got, _ = asyncio.run(collect(f"mti:{emu.path},setup=0", lambda g: len(g) >= 60))
         self._check_values(got, imu, att, 65_000, increments=increments)
 
