@@ -86,6 +86,7 @@ from companion.notify import CoreMode
 from companion.outage import Health, OutageConfig, OutageDetector, Transition, is_zero_fix, quality_failures
 from companion.recorder import SERIAL_DEVICE
 from companion.safety import DR_TURN_DEG, HeadingSpan, SafetyConfig, SafetyNet
+from companion.stalls import GcPauses, LoopLag
 from companion.streams import StreamRequests
 from companion.timebase import TimeMapper, UnixMapper
 from estimator.adaptive import AccelNoiseAdapter, NoiseAdapterConfig
@@ -1566,6 +1567,8 @@ class Service:
         self._rx_host_us = 0
         self._stale = False  # estimates held back as too late (output.max_latency_s)
         self.latency_us: deque[int] = deque(maxlen=100_000)
+        self.loop_lag = LoopLag()  # how late the ticker wakes: the event loop busy elsewhere (companion/stalls.py)
+        self.gc_pauses = GcPauses()
         self.rx_messages = 0
         self.parse_errors = 0
 
@@ -1810,7 +1813,9 @@ class Service:
             if self.signing and time.monotonic() >= next_save_s:
                 next_save_s += SIGNING_SAVE_INTERVAL_S
                 self._save_signing()
-            await asyncio.sleep(0.05)
+            asleep_s = time.monotonic()
+            await asyncio.sleep(TICK_S)
+            self.loop_lag.add(time.monotonic() - asleep_s - TICK_S)
 
     async def _flusher(self) -> None:
         while True:
@@ -1893,6 +1898,7 @@ class Service:
         # what this flight ran with, where it differs from the defaults (paths only: no key material is in Config)
         self.log.info("config_not_default", **{path: value for path, value in self.cfg.as_dict().items()
                                                if path in KEYS and value != KEYS[path].default})
+        self.gc_pauses.start()
         try:
             async with asyncio.TaskGroup() as tg:
                 for link in self.links.values():
@@ -1918,13 +1924,17 @@ class Service:
             pct = {} if not lat else {"latency_p50_us": lat[len(lat) // 2],
                                       "latency_p99_us": lat[min(len(lat) - 1, int(0.99 * len(lat)))],
                                       "latency_max_us": lat[-1]}
+            self.gc_pauses.stop()
             self.log.info("service_stop", estimates=self.core.estimates_sent, rx_messages=self.rx_messages,
-                          dropped=self.queue.dropped, **pct, **dict(self.core.counters))
+                          dropped=self.queue.dropped, **pct, **self.loop_lag.figures(), **self.gc_pauses.figures(),
+                          **dict(self.core.counters))
         return 0
 
     def stop(self) -> None:
         self.stop_event.set()
 
+
+TICK_S = 0.05  # the ticker's period (Core.tick: heartbeats, stream requests, diagnostics, watchdog)
 
 # How often the signing state is written (with an fsync): often enough that an unclean stop loses little of
 # the replay memory, rarely enough for a flash disk (8 640 writes a day)

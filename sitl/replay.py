@@ -16,6 +16,7 @@ import argparse
 import asyncio
 import contextlib
 import dataclasses
+import gc
 import math
 import os
 import signal
@@ -482,6 +483,11 @@ async def run_online(
     if faults:
         proto.transport = faults.wrap(transport, proto, speed=speed)
     player = Player(proto, faults)
+    # The timeline holds every message of the flight (a 60 s scenario: about 50 000 pymavlink objects); a
+    # full collection walking them paused this process for 100 ms (measured at 5x, cruise-jam60), and the
+    # latency it reported was then the player's, not the service's. Frozen, the collector leaves them alone.
+    gc.collect()
+    gc.freeze()
     try:
         # Heartbeats until the service answers (it learns our address from the first datagram).
         deadline = time.monotonic() + wait_service_s
