@@ -73,7 +73,6 @@ from companion.mavio import (
     MSG_ID,
     DecodeError,
     Encoder,
-    Outputs,
     decode_attitude,
     decode_gps,
     decode_imu,
@@ -84,6 +83,7 @@ from companion.mavio import (
 )
 from companion.notify import CoreMode
 from companion.outage import Health, OutageConfig, OutageDetector, Transition, is_zero_fix, quality_failures
+from companion.outputs import EstimateOutput
 from companion.recorder import SERIAL_DEVICE
 from companion.safety import DR_TURN_DEG, HeadingSpan, SafetyConfig, SafetyNet
 from companion.stalls import GcPauses, LoopLag
@@ -258,8 +258,8 @@ class Core:
         self.imu_acc = self._new_accumulator()
         # a restarted service must not repeat the killed one's counter, or the autopilot cannot see the
         # discontinuity: the service passes a per-start value (companion.service.next_reset_counter)
-        self.reset_counter = int(reset_counter_start) % 256
-        self.last_state: NavState | None = None
+        self.out = EstimateOutput(cfg, self.enc, emit=self.emit, log=log, counters=self.counters,
+                                  reset_counter_start=reset_counter_start)
         self.last_nis: float = math.nan
         # consistency (issue 14): every NIS computed in the filter's normal set, per channel, newest last;
         # chi-square with the channel's dim degrees of freedom when the noise fits the sensors
@@ -270,11 +270,7 @@ class Core:
             self.gate(dof)
         self._next_emit_us: int | None = None
         self._grace_until_us: int | None = None
-        self._last_emit_pos: np.ndarray | None = None
-        self._speed_held = False  # VISION_SPEED_ESTIMATE held back (output.speed_max_sigma_mps)
         self._held_beside_gnss = False  # a PX4's estimates held while GNSS is healthy (output.px4_beside_gnss)
-        self._last_emit_tv: tuple[int, np.ndarray] = (0, np.zeros(3))
-        self.estimates_sent = 0
         # health and source sets
         self.detector = OutageDetector(self._outage_config())
         self.safety = SafetyNet(self._safety_config())
@@ -1074,8 +1070,7 @@ class Core:
         self._next_emit_us = t
         self._grace_until_us = t + int(self.cfg["outage.init_grace_s"] * 1e6)
         if had_filter:
-            self.reset_counter += 1
-            self._last_emit_pos = None
+            self.out.discontinuity()
         self.log.info("filter_initialized", t_us=t, pos_ned_m=[round(float(v), 2) for v in pos],
                       reset_counter=self.reset_counter)
         self._safety_end("estimator started from GNSS")
@@ -1113,8 +1108,7 @@ class Core:
             return
         if self.health is Health.OUTAGE:
             f.force_outage(True)
-        self.reset_counter += 1
-        self._last_emit_pos = None
+        self.out.discontinuity()
         self.log.warning("filter_reset", reason=why, reset_counter=self.reset_counter)
         self.text("warning", f"Nav: estimate reset ({why})")
 
@@ -1201,8 +1195,7 @@ class Core:
         if resumed:
             # the autopilot last heard an estimate before the silence, somewhere else: the first one after it
             # is a reset, not a measurement error (reset_counter), however the filter came back to GNSS
-            self.reset_counter += 1
-            self._last_emit_pos = None
+            self.out.discontinuity()
             self.text("notice", f"Nav: vouching again ({why})")
 
     def _stopped_vouching(self, why: str) -> None:
@@ -1279,54 +1272,29 @@ class Core:
             self._stopped_vouching(judged.stopped_now)
         self._integrity_log(st, judged.pos_sigma_m)
         if not judged.vouch and self.cfg["safety.stop_action"] == "silence":
-            self.last_state = st  # diagnostics go on; the autopilot is told nothing
-            self._last_emit_pos = None
+            self.out.withhold(st)  # diagnostics go on; the autopilot is told nothing
             return
         if self.health is Health.NORMAL:
             self.heading_span.update(float(euler_zyx_from_quat(st.q_ned_from_body_wxyz)[2]))
         if self._px4_held_beside_gnss():
-            self.last_state = st
-            self._last_emit_pos = None
+            self.out.withhold(st)
             return
-        if self._last_emit_pos is not None:
-            # a jump is the part of the step the velocity does not explain (a plane at 20 m/s moves 0.7 m
-            # between two 30 Hz estimates without any jump)
-            last_t, last_vel = self._last_emit_tv
-            dt_s = (st.t_us - last_t) * 1e-6
-            unexplained = st.pos_ned_m - self._last_emit_pos - 0.5 * (st.vel_ned_mps + last_vel) * dt_s
-            if float(np.linalg.norm(unexplained)) > float(self.cfg["output.jump_reset_m"]):
-                self.reset_counter += 1
-                self.log.warning("position_jump", reset_counter=self.reset_counter,
-                                 jump_m=round(float(np.linalg.norm(unexplained)), 2))
-        self._last_emit_pos = st.pos_ned_m.copy()
-        self._last_emit_tv = (st.t_us, st.vel_ned_mps.copy())
-        self.last_state = st
-        out = Outputs(
-            vision_position=bool(self.cfg["output.vision_position"]),
-            vision_speed=bool(self.cfg["output.vision_speed"]),
-            odometry=bool(self.cfg["output.odometry"]),
-            autopilot="px4" if self.ap_kind == "px4" else "ardupilot",
-            att_sigma_floor_rad=float(self.cfg["output.attitude_sigma_floor_rad"]),
-        )
         quality = 100 if self.health is Health.NORMAL else (50 if judged.vouch else 1)
         sent = self.safety.inflated(st, judged) if self.safety.active else st
-        speed_max = float(self.cfg["output.speed_max_sigma_mps"])
-        if out.vision_speed and speed_max > 0.0:
-            # ArduPilot fuses VISION_SPEED_ESTIMATE at VISO_VEL_M_NSE whatever covariance it carries: a
-            # velocity we cannot vouch for to this sigma is not sent at all (the position, whose covariance
-            # it does read, goes on)
-            vel_sigma_mps = horizontal_sigma(sent.vel_cov_ned_m2ps2)
-            held = vel_sigma_mps > speed_max
-            if held != self._speed_held:
-                self._speed_held = held
-                self.log.info("vision_speed_held" if held else "vision_speed_resumed",
-                              vel_sigma_mps=round(vel_sigma_mps, 2), limit_mps=speed_max)
-            if held:
-                self.counters["vision_speed_held"] += 1
-                out = dataclasses.replace(out, vision_speed=False)
-        for m in self.enc.estimate(sent, self.reset_counter, out, quality):
-            self.emit("autopilot", m)
-        self.estimates_sent += 1
+        self.out.send(st, sent, autopilot="px4" if self.ap_kind == "px4" else "ardupilot", quality=quality)
+
+    @property
+    def reset_counter(self) -> int:
+        return self.out.reset_counter
+
+    @property
+    def last_state(self) -> NavState | None:
+        """The last estimate made (sent or withheld)."""
+        return self.out.last_state
+
+    @property
+    def estimates_sent(self) -> int:
+        return self.out.estimates_sent
 
     def mode(self) -> CoreMode:
         """The facts of the systemd mode line (companion.notify.mode_text)."""
