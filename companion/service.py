@@ -89,6 +89,7 @@ from companion.safety import DR_TURN_DEG, HeadingSpan, SafetyConfig, SafetyNet
 from companion.stalls import GcPauses, LoopLag
 from companion.streams import StreamRequests
 from companion.timebase import TimeMapper, UnixMapper
+from companion.timesync import TimeSyncPart
 from estimator.adaptive import AccelNoiseAdapter, NoiseAdapterConfig
 from estimator.filter import FilterConfig, FilterFault, NavFilter
 from estimator.geodesy import Origin, fix_from_geodetic
@@ -226,7 +227,7 @@ class Core:
         # the headings flown with GNSS good since the filter started: is the dead reckoning calibrated?
         self.heading_span = HeadingSpan()
         self.mapper = TimeMapper()
-        self._timesync_sent: deque[int] = deque(maxlen=8)
+        self.timesync = TimeSyncPart(self.enc, self.mapper, emit=self.emit, counters=self.counters)
         # inputs
         self.direct_imu = cfg["inputs.imu"] != "mavlink"
         self.direct_gps = cfg["inputs.gps"] != "mavlink"
@@ -290,7 +291,6 @@ class Core:
         self.seen_host_us = self.streams.seen_host_us  # when each message kind was last received (host µs)
         self._next_hb_us = 0
         self._next_diag_us = 0
-        self._next_timesync_us = 0
         self._next_stats_us = 0
         self._last_watchdog_us = 0
         # set by Service: input queued but not consumed (then the ticker must not feed the watchdog)
@@ -442,7 +442,7 @@ class Core:
                 self.unix.observe_system_time(int(msg.time_unix_usec), int(msg.time_boot_ms))
                 self.mapper.observe(host_us, int(msg.time_boot_ms) * 1000)
             elif kind == "TIMESYNC":
-                self._on_timesync(msg, host_us, link)
+                self.timesync.on_message(msg, host_us, link)
             elif kind == "COMMAND_ACK":
                 self._on_command_ack(msg)
             else:
@@ -1352,11 +1352,8 @@ class Core:
         if hz > 0 and host_us >= self._next_diag_us:
             self._next_diag_us = host_us + int(1e6 / hz)
             self._diagnostics()
-        if (self.direct_imu or self.direct_gps) and host_us >= self._next_timesync_us and self.ap_sysid is not None:
-            self._next_timesync_us = host_us + 1_000_000
-            ts1 = host_us * 1000
-            self._timesync_sent.append(ts1)
-            self.emit("autopilot", self.enc.timesync(0, ts1))
+        if (self.direct_imu or self.direct_gps) and self.ap_sysid is not None:
+            self.timesync.maybe_request(host_us)  # the host clock mapped onto the autopilot's (direct sensors)
         if host_us >= self._next_stats_us:
             if self._next_stats_us:
                 est: dict[str, object] = {}
@@ -1411,22 +1408,7 @@ class Core:
     def expect_timesync_answer(self, ts1: int) -> None:
         """Take a TIMESYNC answer echoing ``ts1`` as answering a request of ours (a re-run of a flight record,
         where the live core's requests are not recorded: sitl.offline.rerun_record)."""
-        self._timesync_sent.append(ts1)
-
-    def _on_timesync(self, msg: Any, host_us: int, link: str) -> None:
-        if msg.tc1 == 0:
-            # a request: answered with our clock as we map it onto the autopilot's (ns), ts1 echoed. PX4 converts
-            # the usec stamps we send through the offset its TIMESYNC measures, and ours are already on its
-            # clock: answered with the host clock, the two differed by ~24000 s and once PX4's sync converged
-            # EKF2 dropped our estimates and landed (sitl px4, 2026-12-17). So our clock must read as the
-            # autopilot's; before we have a mapping, no answer (PX4 then stamps on arrival, unsynchronised)
-            t_ap_us = self.mapper.to_autopilot_us(host_us)
-            if t_ap_us is None:
-                self.counters["timesync_unanswered"] += 1
-                return
-            self.emit(link, self.enc.timesync(t_ap_us * 1000, int(msg.ts1)))
-        elif int(msg.ts1) in self._timesync_sent:
-            self.mapper.observe_timesync(int(msg.ts1), int(msg.tc1), host_us * 1000)
+        self.timesync.expect_answer(ts1)
 
     def _param_safe(self, path: str, value: Value) -> str:
         """"" if the filter would accept the configuration with ``path = value``, else why not."""
@@ -1444,7 +1426,7 @@ class Core:
 
     def _on_service_message(self, msg: Any, host_us: int, link: str) -> None:
         if msg.get_type() == "TIMESYNC":
-            self._on_timesync(msg, host_us, link)
+            self.timesync.on_message(msg, host_us, link)
             return
         self.gcs.on_message(msg, link)
 
