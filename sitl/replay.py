@@ -485,7 +485,8 @@ async def run_online(
     player = Player(proto, faults)
     # The timeline holds every message of the flight (a 60 s scenario: about 50 000 pymavlink objects); a
     # full collection walking them paused this process for 100 ms (measured at 5x, cruise-jam60), and the
-    # latency it reported was then the player's, not the service's. Frozen, the collector leaves them alone.
+    # latency it reported was then the player's, not the service's. Frozen, the collector leaves them alone
+    # (until the replay ends: a process that runs many replays, the test suite, must not keep them all).
     gc.collect()
     gc.freeze()
     try:
@@ -528,6 +529,7 @@ async def run_online(
             print(player.progress(bar=True), file=sys.stderr, flush=True)
         await asyncio.sleep(tail_s)
     finally:
+        gc.unfreeze()
         proto.transport.close()
         transport.close()
     if live:
