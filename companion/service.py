@@ -112,6 +112,7 @@ from estimator.types import (
 )
 
 Emit = Callable[[str, Any], None]
+TICK_S = 0.05  # the ticker's period (Core.tick: heartbeats, stream requests, diagnostics, watchdog)
 
 # NAMED_VALUE_FLOAT "MODE" values (read by sitl.replay's live status)
 MODE_VALUE = {Health.NORMAL: 0.0, Health.OUTAGE: 1.0, Health.WAITING: 2.0, Health.RECOVERING: 3.0}
@@ -1883,8 +1884,6 @@ class Service:
     def stop(self) -> None:
         self.stop_event.set()
 
-
-TICK_S = 0.05  # the ticker's period (Core.tick: heartbeats, stream requests, diagnostics, watchdog)
 
 # How often the signing state is written (with an fsync): often enough that an unclean stop loses little of
 # the replay memory, rarely enough for a flash disk (8 640 writes a day)

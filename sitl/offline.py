@@ -19,11 +19,11 @@ from typing import Any
 
 from companion.config import Config, build_config
 from companion.logs import QuietLog
-from companion.service import Core
+from companion.service import TICK_S, Core
 from sitl.replay import Player, ReplayResult, ScriptedAutopilot, _mav, finish
 from sitl.replay_source import ReplayInput
 
-TICK_US = 50_000  # the service's ticker runs every 50 ms
+TICK_US = round(TICK_S * 1e6)  # the service's ticker period, in the core's host µs
 
 
 class _Pipe:
