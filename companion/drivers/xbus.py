@@ -352,9 +352,9 @@ def decode_mtdata2(payload: bytes | memoryview, nbytes: int = 0) -> MtData2 | No
     """Decode an MTData2 payload; None if a packet's size runs past the payload or is inconsistent."""
     n = len(payload)
     i = 0
-    pc = stf = stc = sw = None
-    quat = euler = acc = facc = gyro = mag = dq = dv = None
-    temp = None
+    ints: dict[int, int] = {}  # the integer packets by kind (_INT_FMT)
+    reals: dict[int, tuple[float, ...]] = {}  # the real-valued packets by kind (_COUNT), any precision
+    sw = None
     coord = COORD_ENU
     unknown: list[int] = []
     while i < n:
@@ -366,69 +366,29 @@ def decode_mtdata2(payload: bytes | memoryview, nbytes: int = 0) -> MtData2 | No
         if i + size > n:
             return None
         kind = xdi & 0xFFF0
-        prec = xdi & 0x3
-        if kind == XDI_PACKET_COUNTER:
-            if size != 2:
+        if kind in _INT_FMT:
+            st = _U16 if _INT_FMT[kind] == "H" else _U32
+            if size != st.size:
                 return None
-            pc = _U16.unpack_from(payload, i)[0]
-        elif kind == XDI_SAMPLE_TIME_FINE:
-            if size != 4:
+            ints[kind] = st.unpack_from(payload, i)[0]
+        elif kind in _COUNT:
+            v = _reals(payload, i, size, xdi & 0x3, _COUNT[kind])
+            if v is None:
                 return None
-            stf = _U32.unpack_from(payload, i)[0]
-        elif kind == XDI_QUATERNION:
-            quat = _reals(payload, i, size, prec, 4)
-            coord = xdi & 0xC
-            if quat is None:
-                return None
-        elif kind == XDI_ACCELERATION:
-            acc = _reals(payload, i, size, prec, 3)
-            if acc is None:
-                return None
-        elif kind == XDI_RATE_OF_TURN:
-            gyro = _reals(payload, i, size, prec, 3)
-            if gyro is None:
-                return None
-        elif kind == XDI_FREE_ACCELERATION:
-            facc = _reals(payload, i, size, prec, 3)
-            if facc is None:
-                return None
-        elif kind == XDI_MAGNETIC_FIELD:
-            mag = _reals(payload, i, size, prec, 3)
-            if mag is None:
-                return None
-        elif kind == XDI_STATUS_WORD:
-            if size != 4:
-                return None
-            sw = _U32.unpack_from(payload, i)[0]
-        elif kind == XDI_EULER_ANGLES:
-            euler = _reals(payload, i, size, prec, 3)
-            coord = xdi & 0xC
-            if euler is None:
-                return None
-        elif kind == XDI_TEMPERATURE:
-            t = _reals(payload, i, size, prec, 1)
-            if t is None:
-                return None
-            temp = t[0]
-        elif kind == XDI_SAMPLE_TIME_COARSE:
-            if size != 4:
-                return None
-            stc = _U32.unpack_from(payload, i)[0]
-        elif kind == XDI_DELTA_Q:
-            dq = _reals(payload, i, size, prec, 4)
-            if dq is None:
-                return None
-        elif kind == XDI_DELTA_V:
-            dv = _reals(payload, i, size, prec, 3)
-            if dv is None:
-                return None
+            reals[kind] = v
+            if kind in (XDI_QUATERNION, XDI_EULER_ANGLES):
+                coord = xdi & 0xC
         elif kind == XDI_STATUS_BYTE and size == 1:
             sw = payload[i] if sw is None else sw
         else:
             unknown.append(xdi)
         i += size
-    return MtData2(pc, stf, stc, quat, euler, acc, facc, gyro, mag, temp, sw,  # type: ignore[arg-type]
-                   COORD_NAMES[coord], tuple(unknown), nbytes, dq, dv)  # type: ignore[arg-type]  # fmt: skip
+    temp = reals.get(XDI_TEMPERATURE)
+    return MtData2(ints.get(XDI_PACKET_COUNTER), ints.get(XDI_SAMPLE_TIME_FINE), ints.get(XDI_SAMPLE_TIME_COARSE),
+                   reals.get(XDI_QUATERNION), reals.get(XDI_EULER_ANGLES), reals.get(XDI_ACCELERATION),  # type: ignore[arg-type]
+                   reals.get(XDI_FREE_ACCELERATION), reals.get(XDI_RATE_OF_TURN), reals.get(XDI_MAGNETIC_FIELD),  # type: ignore[arg-type]
+                   None if temp is None else temp[0], ints.get(XDI_STATUS_WORD, sw), COORD_NAMES[coord],
+                   tuple(unknown), nbytes, reals.get(XDI_DELTA_Q), reals.get(XDI_DELTA_V))  # type: ignore[arg-type]  # fmt: skip
 
 
 # --- MTData2 fast path ------------------------------------------------------------------------------
