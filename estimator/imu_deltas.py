@@ -183,10 +183,12 @@ class DeltaAccumulator:
         if w is None or a is None:
             self._reject("non-finite sample")
             return None
-        inc = _increment_parts(s) if isinstance(s, ImuIncrement) else None
-        if isinstance(s, ImuIncrement) and inc is None:
-            self._reject("invalid increment")
-            return None
+        inc: _Parts | None = None
+        if isinstance(s, ImuIncrement):
+            inc = _parts(s.dt_us, s.dq_body_wxyz, s.dv_body_mps)
+            if inc is None:
+                self._reject("invalid increment")
+                return None
         t = int(s.t_us)
         prev_t = self._prev_t
         if prev_t is not None:
@@ -408,12 +410,9 @@ def _parts(dt_us: object, dq_in: object, dv_in: object) -> _Parts | None:
     return dq, (vx, vy, vz), _rotvec_from_quat(*dq)
 
 
-def _increment_parts(s: ImuIncrement) -> _Parts | None:
-    """(dq, dv, rotvec(dq)) of an increment, or None when it is not valid."""
-    return _parts(s.dt_us, s.dq_body_wxyz, s.dv_body_mps)
-
-
 def _quat_from_rotvec(x: float, y: float, z: float) -> tuple[float, float, float, float]:
+    """``estimator.quaternion.quat_exp`` of one vector in floats (per input sample: numpy's call overhead on a
+    3-vector costs more than the formula)."""
     ang = math.sqrt(x * x + y * y + z * z)
     if ang < 1e-9:
         return (1.0 - ang * ang / 8.0, 0.5 * x, 0.5 * y, 0.5 * z)
@@ -422,6 +421,7 @@ def _quat_from_rotvec(x: float, y: float, z: float) -> tuple[float, float, float
 
 
 def _rotvec_from_quat(w: float, x: float, y: float, z: float) -> tuple[float, float, float]:
+    """``estimator.quaternion.quat_log`` of one unit quaternion in floats (sign-canonical), as above."""
     if w < 0.0:
         w, x, y, z = -w, -x, -y, -z
     s = math.sqrt(x * x + y * y + z * z)
