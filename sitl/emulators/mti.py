@@ -146,7 +146,6 @@ class MtiEmulator(PtyEmulator):
         j = 0
         q = (1.0, 0.0, 0.0, 0.0)
         t_first = self.imu[0].t_us if self.imu else 0
-        prev: ImuSample | None = None
         for k, s in enumerate(self.imu):
             while j < len(ahrs) and ahrs[j].t_us <= s.t_us:
                 q = tuple(float(x) for x in ahrs[j].q_ned_from_body_wxyz)  # type: ignore[assignment]
@@ -154,17 +153,16 @@ class MtiEmulator(PtyEmulator):
             stf = (self.stf0 + (s.t_us - t_first) // 100) & 0xFFFFFFFF
             counter = (self.counter0 + k) & 0xFFFF
             if self.generation == "mk4":
-                yield s.t_us, self._mtdata2(k, counter, stf, s, q, prev)
+                yield s.t_us, self._mtdata2(k, counter, stf, s, q)
             else:
                 yield s.t_us, self._mtdata(counter, s, q)
-            prev = s
 
-    def _output_increments(self, k: int, prev: ImuSample | None, s: ImuSample) -> tuple[
-            tuple[float, ...], tuple[float, ...]]:  # fmt: skip
-        """DeltaQ / DeltaV of output sample k: its internal intervals composed (q ⊗ dq, dv + C(q) dv_i)."""
+    def _output_increments(self, k: int) -> tuple[tuple[float, ...], tuple[float, ...]]:
+        """DeltaQ / DeltaV of output sample k: its internal intervals composed (q ⊗ dq, dv + C(q) dv_i); the
+        first sample's, which has none before it, held over one output period."""
         n = self.sdi_factor
-        if n == 1 or k == 0:
-            return self._increments(prev, s)
+        if k == 0:
+            return self._increments(None, self.imu[0])
         q: tuple[float, ...] = (1.0, 0.0, 0.0, 0.0)
         dv = (0.0, 0.0, 0.0)
         sub = self.internal[n * (k - 1): n * k + 1]
@@ -199,8 +197,7 @@ class MtiEmulator(PtyEmulator):
             q = _qmul(q, _rotvec_quat([h * c for c in w]))
         return q, tuple(dv)
 
-    def _mtdata2(self, k: int, counter: int, stf: int, s: ImuSample, q: Sequence[float],
-                 prev: ImuSample | None = None) -> bytes:  # fmt: skip
+    def _mtdata2(self, k: int, counter: int, stf: int, s: ImuSample, q: Sequence[float]) -> bytes:
         out = bytearray()
         inc: tuple[tuple[float, ...], tuple[float, ...]] | None = None
         for xdi, freq in self.items:
@@ -226,7 +223,7 @@ class MtiEmulator(PtyEmulator):
             elif kind == 0x8020:
                 data = encode_reals(device_vector(s.gyro_body_radps, coord), prec)
             elif kind in (0x8030, 0x4010):  # DeltaQ, DeltaV
-                inc = inc or self._output_increments(k, prev, s)
+                inc = inc or self._output_increments(k)
                 dq, dv = inc
                 data = encode_reals((dq[0], *device_vector(dq[1:], coord)) if kind == 0x8030 else
                                     device_vector(dv, coord), prec)  # fmt: skip
