@@ -81,6 +81,19 @@ class AttitudeSample:
 
 
 @dataclass(frozen=True, slots=True)
+class BaroSample:
+    """One barometer reading as a pressure altitude (not in the paper: the vertical aid of an outage).
+
+    ``alt_m`` is the ISA pressure altitude, up, m (``estimator.baro.pressure_altitude_m``); its offset from
+    the NED origin's height is unknown and drifts (weather, temperature, rotor downwash), which the filter
+    estimates as the barometer bias state (docs/estimator.md "Barometer").
+    """
+
+    t_us: int
+    alt_m: float
+
+
+@dataclass(frozen=True, slots=True)
 class GnssFix:
     """One GNSS solution already expressed in the local NED frame of the origin.
 

@@ -33,6 +33,7 @@ from typing import Any
 import numpy as np
 
 from companion.clitools import entry_point
+from estimator.baro import pressure_pa
 from sitl.replay_source import ReplayInput, load_source, parse_outage
 from sitl.scoring import Estimates, Score, figure, score, table, write_csv
 
@@ -73,6 +74,9 @@ def build_timeline(inp: ReplayInput, mav: Any) -> list[tuple[int, Any]]:
             float(last_gyro[0]), float(last_gyro[1]), float(last_gyro[2]))))
     for fix in inp.gnss:
         ev.append((fix.t_us, 2, gps_raw_int(mav, fix)))
+    for b in inp.baro:  # as ArduPilot streams it: absolute pressure in hPa, temperature in cdegC
+        ev.append((b.t_us, 5, mav.scaled_pressure_encode(
+            b.t_us // 1000, pressure_pa(b.alt_m) / 100.0, 0.0, 2000)))
     t0, t1 = inp.span_us
     t0 -= t0 % 1_000_000
     for t in range(t0, t1 + 1, 1_000_000):

@@ -20,7 +20,7 @@ from typing import Literal
 import numpy as np
 
 from estimator.geodesy import Convention, Origin, geodetic_from_ned, ned_from_geodetic
-from estimator.types import AttitudeSample, FixType, FloatArray, GnssGeodetic, ImuSample
+from estimator.types import AttitudeSample, BaroSample, FixType, FloatArray, GnssGeodetic, ImuSample
 
 Autopilot = Literal["ardupilot", "px4"]
 
@@ -60,6 +60,8 @@ class ReplayInput:
     # real log, which runs on the service's defaults
     imu_class: str | None = None
     gnss_latency_s: float | None = None
+    # the barometer as the autopilot streams it (SCALED_PRESSURE); empty when the source has none
+    baro: list[BaroSample] = field(default_factory=list)
 
     def service_settings(self) -> dict[str, float | str]:
         """What an integrator would configure for this vehicle: the antenna lever arm, when known; for a
