@@ -163,6 +163,12 @@ SCHEMA: tuple[Key, ...] = (
     Key("inputs", "gps_delay_auto", bool, True, "",
         "estimate the MAVLink GPS lag online from the velocity changes of the fixes against the IMU's "
         "(estimator.latency; used once confident, within 0-0.3 s; logged as gnss_latency)"),
+    Key("inputs", "baro", str, "auto", "",
+        "the autopilot's barometer (SCALED_PRESSURE) as the vertical aid, with its own bias state, fused "
+        "from the first valid reading (docs/estimator.md \"Barometer\"; not in the paper): auto = with "
+        "filter.preset default, not with the paper's and the benchmark's; on; off",
+        choices=("auto", "on", "off")),
+    Key("inputs", "baro_rate_hz", float, 10.0, "Hz", "SCALED_PRESSURE rate requested", 1, 50),
     Key("inputs", "request_streams", bool, True, "", "ask the autopilot for the streams at start and when they stop"),
     Key("inputs", "imu_timeout_s", float, 0.5, "s", "IMU silence (host time) after which estimates stop",
         0.05, 10, param="NAV_IMU_TOUT"),
@@ -231,6 +237,12 @@ SCHEMA: tuple[Key, ...] = (
         choices=("preset", "on", "off")),
     Key("filter", "gyro_drift_rw", float, 0.0, "rad/s^2/sqrt(Hz)",
         "random walk of the gyro bias drift rate; 0 = preset", 0, 0.01, param="NAV_GYR_DRW"),
+    Key("filter", "baro_noise_m", float, 0.0, "m",
+        "barometer white noise, 1-sigma (short-term scatter of the pressure altitude: sensor noise, "
+        "rotor downwash, gusts); 0 = preset (0.5 m)", 0, 20, param="NAV_BARO_NSE"),
+    Key("filter", "baro_bias_rw", float, 0.0, "m/sqrt(s)",
+        "random walk of the barometer bias (weather, temperature, the static-pressure error of the "
+        "airframe); 0 = preset (0.05 m/sqrt(s))", 0, 5, param="NAV_BARO_BRW"),
     Key("filter", "min_pos_sigma_m", float, 0.2, "m",
         "floor on the receiver's reported position accuracy (h_acc/v_acc) used as GNSS noise; an RTK "
         "1 cm is real, but the inertial model is not consistent to 1 cm, and the gate would fail on it",

@@ -23,9 +23,10 @@ from typing import Any
 import numpy as np
 from pymavlink.dialects.v20 import ardupilotmega as mav2
 
+from estimator.baro import pressure_altitude_m
 from estimator.geodesy import Origin
 from estimator.quaternion import dcm_from_quat, euler_zyx_from_quat, quat_from_euler_zyx
-from estimator.types import AttitudeSample, FixType, FloatArray, GnssGeodetic, ImuSample, NavState
+from estimator.types import AttitudeSample, BaroSample, FixType, FloatArray, GnssGeodetic, ImuSample, NavState
 
 G0_MPS2 = 9.80665
 MG_TO_MPS2 = G0_MPS2 * 1e-3
@@ -49,6 +50,7 @@ MSG_ID = {
     "GPS2_RAW": mav2.MAVLINK_MSG_ID_GPS2_RAW,
     "GPS_GLOBAL_ORIGIN": mav2.MAVLINK_MSG_ID_GPS_GLOBAL_ORIGIN,
     "SYSTEM_TIME": mav2.MAVLINK_MSG_ID_SYSTEM_TIME,
+    "SCALED_PRESSURE": mav2.MAVLINK_MSG_ID_SCALED_PRESSURE,
 }
 
 
@@ -136,6 +138,16 @@ def decode_attitude(msg: Any) -> AttitudeSample:
     if q[0] < 0:
         q = -q
     return AttitudeSample(t_us=t_us, q_ned_from_body_wxyz=q)
+
+
+def decode_baro(msg: Any) -> BaroSample:
+    """SCALED_PRESSURE (the autopilot's first barometer: press_abs in hPa) -> BaroSample (ISA pressure
+    altitude). A pressure that is not finite or not in 100-1200 hPa (an absent sensor reads 0) is refused."""
+    press_hpa = float(msg.press_abs)
+    alt_m = pressure_altitude_m(press_hpa * 100.0) if math.isfinite(press_hpa) else math.nan
+    if not math.isfinite(alt_m):
+        raise DecodeError(f"SCALED_PRESSURE: pressure {press_hpa!r} hPa is not a barometer reading")
+    return BaroSample(t_us=int(msg.time_boot_ms) * 1000, alt_m=alt_m)
 
 
 def _dop(raw: int) -> float:

@@ -74,6 +74,7 @@ from companion.mavio import (
     DecodeError,
     Encoder,
     decode_attitude,
+    decode_baro,
     decode_gps,
     decode_imu,
     decode_origin,
@@ -87,7 +88,7 @@ from companion.outputs import EstimateOutput
 from companion.recorder import SERIAL_DEVICE
 from companion.safety import DR_TURN_DEG, HeadingSpan, SafetyConfig, SafetyNet
 from companion.stalls import GcPauses, LoopLag
-from companion.streams import StreamRequests
+from companion.streams import StreamRequests, baro_wanted
 from companion.timebase import TimeMapper, UnixMapper
 from companion.timesync import TimeSyncPart
 from estimator.adaptive import AccelNoiseAdapter, NoiseAdapterConfig
@@ -100,6 +101,7 @@ from estimator.latency import GnssLatencyEstimator
 from estimator.quaternion import euler_zyx_from_quat
 from estimator.types import (
     AttitudeSample,
+    BaroSample,
     FixType,
     FloatArray,
     FusionReport,
@@ -163,6 +165,8 @@ def filter_config_from(cfg: Config, base: FilterConfig | None = None) -> FilterC
         ("filter.min_vel_sigma_mps", "gnss_min_vel_sigma_mps"),
         ("filter.init_yaw_sigma_rad", "init_yaw_sigma_rad"),
         ("filter.gyro_drift_rw", "gyro_drift_rw"),
+        ("filter.baro_noise_m", "baro_sigma_m"),
+        ("filter.baro_bias_rw", "baro_bias_rw"),
     ):
         v = float(cfg[key])
         if v > 0.0:
@@ -241,6 +245,10 @@ class Core:
         self.imu_alive = False
         self.imu_count = 0
         self.last_att: AttitudeSample | None = None
+        self.last_baro: BaroSample | None = None
+        # the barometer bias state is switched on at the first valid reading (inputs.baro = "auto") and kept
+        # for every filter after it (docs/estimator.md "Barometer")
+        self.baro_on = False
         self.last_gps_time: dict[int, int] = {}
         self._last_gps_content: dict[int, tuple[int, ...]] = {}
         self.last_geodetic: GnssGeodetic | None = None
@@ -266,7 +274,7 @@ class Core:
         # consistency (issue 14): every NIS computed in the filter's normal set, per channel, newest last;
         # chi-square with the channel's dim degrees of freedom when the noise fits the sensors
         self.nis_log: dict[str, deque[float]] = {
-            ch: deque(maxlen=NIS_LOG_LEN) for ch in ("gnss_vel", "gnss_pos", "attitude")}
+            ch: deque(maxlen=NIS_LOG_LEN) for ch in ("gnss_vel", "gnss_pos", "attitude", "baro")}
         self._gate_cache: dict[int, float] = {}
         for dof in (1, 2, 3):  # scipy's import and first call take a while: not on the estimation path
             self.gate(dof)
@@ -353,7 +361,8 @@ class Core:
     def _filter_config_for(self, cfg: Config) -> FilterConfig:
         """The filter configuration ``cfg`` gives, from the preset again (a key set back to 0 = preset
         returns to the preset's value), with the origin this core has learned."""
-        return filter_config_from(cfg, self._filter_base).replace(origin_lat_rad=self.fcfg.origin_lat_rad)
+        return filter_config_from(cfg, self._filter_base).replace(origin_lat_rad=self.fcfg.origin_lat_rad,
+                                                                  baro=self.baro_on)
 
     def _new_accumulator(self) -> DeltaAccumulator:
         return DeltaAccumulator(max(1, round(1e6 / float(self.cfg["filter.rate_hz"]))))
@@ -437,6 +446,9 @@ class Core:
             elif kind in GPS_TYPES:
                 if not self.direct_gps:
                     self._on_mav_gps(msg, host_us)
+            elif kind == "SCALED_PRESSURE":
+                if baro_wanted(self.cfg):
+                    self._on_baro(decode_baro(msg))
             elif kind == "GPS_GLOBAL_ORIGIN":
                 self._on_origin(decode_origin(msg))
             elif kind == "SYSTEM_TIME":
@@ -671,6 +683,39 @@ class Core:
         self._log_nis(rep)
         if not rep.fused and rep.reason == "gate":
             self.counters["attitude_gated"] += 1
+
+    # -------------------------------------------------------------------- barometer
+    def _on_baro(self, b: BaroSample) -> None:
+        """A barometer reading (not in the paper; docs/estimator.md "Barometer"): fused in every GNSS state,
+        an outage included (it is the vertical aid there). Refused and counted: time not increasing, more than
+        1 s away from the IMU's time (another time base), a reading the NIS gate refuses."""
+        last = self.last_baro
+        if last is not None and b.t_us <= last.t_us:
+            self.reject("baro_duplicate" if b.t_us == last.t_us else "baro_time_backwards")
+            return
+        self.last_baro = b
+        if self.last_imu_us is not None and abs(b.t_us - self.last_imu_us) > 1_000_000:
+            self.reject("baro_stale", dt_s=round((b.t_us - self.last_imu_us) * 1e-6, 3))
+            return
+        if not self.baro_on:
+            self.baro_on = True
+            self.fcfg = self.fcfg.replace(baro=True)
+            self.log.info("baro_on", alt_m=round(b.alt_m, 2))
+        f = self.filter
+        if f is None or not f.initialized:
+            return
+        if not f.config.baro:
+            f.config = f.config.replace(baro=True)  # the state is added; the next reading starts it
+        try:
+            rep = f.update_baro(b, gate_nis=self.gate(1))
+        except FilterFault as exc:
+            self._filter_fault(exc)
+            return
+        self._log_nis(rep)
+        if rep.fused:
+            self.counters["baro_fused"] += 1
+        elif rep.reason == "gate":
+            self.counters["baro_gated"] += 1
 
     # -------------------------------------------------------------------- GNSS
     def _on_mav_gps(self, msg: Any, host_us: int) -> None:
@@ -1126,6 +1171,7 @@ class Core:
         self._drop_filter(why)
         self.last_imu_us = None
         self.last_att = None
+        self.last_baro = None
         self.last_gps_time.clear()
         self.last_good_fix = None
         self.first_good_geo = None
@@ -1371,6 +1417,9 @@ class Core:
                 est["heading_span_deg"] = round(self.heading_span.span_deg, 1)
                 if bool(self.cfg["filter.imu_noise_meter"]):
                     est["imu_noise_factors"] = [round(v, 2) for v in self._imu_noise_factors]
+                f = self.filter
+                if f is not None and math.isfinite(f.baro_bias_m):
+                    est["baro_bias_m"] = round(f.baro_bias_m, 2)
                 self.log.info("stats", estimates=self.estimates_sent, health=self.health.value,
                               reset_counter=self.reset_counter, **est, **nis, **dict(self.counters))
             self._next_stats_us = host_us + 10_000_000
@@ -1382,7 +1431,7 @@ class Core:
         med = self.nis_medians(last=NIS_DIAG_WINDOW)
         for name, value in (("MODE", MODE_VALUE[self.health]), ("POS_SIGMA", sigma), ("NIS", self.last_nis),
                             ("NIS_VEL", med["gnss_vel"]), ("NIS_POS", med["gnss_pos"]),
-                            ("RESETS", float(self.reset_counter))):
+                            ("NIS_BARO", med["baro"]), ("RESETS", float(self.reset_counter))):
             self.emit("all", self.enc.named_value_float(t_ms, name, value))
 
     def _imu_preference(self) -> tuple[str, ...]:

@@ -2,7 +2,8 @@
 service core (companion/service.py), sans-I/O like it.
 
 What is wanted (``wanted``): the IMU and attitude messages (unless a direct MTi gives them), the GPS (unless a
-direct receiver does; ``inputs.gps_instance`` 2 asks for GPS2_RAW) and SYSTEM_TIME at 1 Hz, each with
+direct receiver does; ``inputs.gps_instance`` 2 asks for GPS2_RAW), the barometer (SCALED_PRESSURE, when
+``baro_wanted``) and SYSTEM_TIME at 1 Hz, each with
 MAV_CMD_SET_MESSAGE_INTERVAL at its configured rate. With ``inputs.imu_message = "auto"`` the IMU asked for
 is the first of the autopilot's preference (Core._imu_preference: PX4's raw SCALED_IMU, else HIGHRES_IMU),
 and any IMU message flowing counts as the stream flowing, except on PX4, where only the preferred one does.
@@ -21,9 +22,16 @@ from typing import Any
 from companion.config import Config
 from companion.mavio import ATT_TYPES, MSG_ID, Encoder
 
-__all__ = ["StreamRequests"]
+__all__ = ["StreamRequests", "baro_wanted"]
 
 _NEVER = -(1 << 62)
+
+
+def baro_wanted(cfg: Config) -> bool:
+    """Whether the barometer is asked for and fused (``inputs.baro``; auto: with the product's preset only,
+    the paper's method and its benchmark have none)."""
+    use = cfg["inputs.baro"]
+    return bool(use == "on" or (use == "auto" and cfg["filter.preset"] == "default"))
 MAX_BACKOFF_US = 30_000_000
 
 
@@ -62,6 +70,8 @@ class StreamRequests:
         if not direct_gps:
             gps = "GPS_RAW_INT" if int(cfg["inputs.gps_instance"]) == 1 else "GPS2_RAW"
             out.append((gps, (gps,), float(cfg["inputs.gps_rate_hz"])))
+        if baro_wanted(cfg):
+            out.append(("SCALED_PRESSURE", ("SCALED_PRESSURE",), float(cfg["inputs.baro_rate_hz"])))
         out.append(("SYSTEM_TIME", ("SYSTEM_TIME",), 1.0))
         return out
 

@@ -28,6 +28,7 @@ from estimator.geodesy import EARTH_RATE_RADPS, WGS84_A_M, gravity_mps2
 from estimator.quaternion import xi_matrix
 from estimator.types import (
     AttitudeSample,
+    BaroSample,
     FixType,
     FloatArray,
     FusionReport,
@@ -138,6 +139,13 @@ class FilterConfig:
     gyro_drift: bool = False
     gyro_drift_rw: float = 2e-6  # rad/s^2/sqrt(s)
     init_gyro_drift_sigma_radps2: float = 3e-5
+    # --- barometer bias state (product, not in the paper; docs/estimator.md "Barometer") ---
+    # y_baro = -p_d + b + white noise of baro_sigma_m, b the pressure-altitude offset of the NED origin
+    # (weather, temperature, the airframe's static-pressure error), a random walk of baro_bias_rw. The state
+    # is the last one; the service switches it on at the first barometer reading (``baro``).
+    baro: bool = False
+    baro_sigma_m: float = 0.5
+    baro_bias_rw: float = 0.05  # m/sqrt(s)
 
     @classmethod
     def paper(cls) -> FilterConfig:
@@ -302,6 +310,9 @@ class NavFilter:
     def __init__(self, config: FilterConfig | None = None) -> None:
         self._n = M.N_STATE
         self._gd: slice | None = None
+        self._ib = -1  # the barometer bias column (FilterConfig.baro), -1 without it
+        self._baro_ready = False  # the bias has been started from a reading (update_baro)
+        self.rejected_baro = 0
         self._q_dt = -1.0
         self._offset_phi = 1.0
         self._acc_noise_scale = 1.0  # on acc_noise_density**2 (estimator.adaptive; set_acc_noise_scale)
@@ -344,13 +355,17 @@ class NavFilter:
     @config.setter
     def config(self, cfg: FilterConfig) -> None:
         self.validate_config(cfg)
-        n = M.N_STATE + (3 if cfg.ahrs_offset else 0) + (3 if cfg.gyro_drift else 0)
-        gd = slice(n - 3, n) if cfg.gyro_drift else None
+        n = M.N_STATE + (3 if cfg.ahrs_offset else 0) + (3 if cfg.gyro_drift else 0) + (1 if cfg.baro else 0)
+        nb = n - 1 if cfg.baro else n  # the optional blocks in order: AHRS_O, gyro drift, baro bias (last)
+        gd = slice(nb - 3, nb) if cfg.gyro_drift else None
         old = cast("FilterConfig | None", getattr(self, "_cfg", None))
-        if old is not None and hasattr(self, "_x") and (n != self._n or cfg.ahrs_offset != old.ahrs_offset):
+        if old is not None and hasattr(self, "_x") and (
+            n != self._n or cfg.ahrs_offset != old.ahrs_offset or cfg.gyro_drift != old.gyro_drift
+        ):
             self._resize(n, old, cfg)  # optional states switched on or off: keep the rest
         self._n = n
         self._gd = gd
+        self._ib = n - 1 if cfg.baro else -1
         sp = SigmaPoints(n, cfg.ukf_alpha, cfg.ukf_beta, cfg.ukf_kappa)
         # augmented form: only noise terms with non-zero variance enter the sigma points (a zero
         # variance, e.g. the paper's literal a_w of eq. (11), would make the augmented P singular)
@@ -390,14 +405,14 @@ class NavFilter:
             "gnss_outage_pos_sigma_m", "gnss_outage_vel_sigma_mps", "gnss_min_pos_sigma_m",
             "gnss_min_vel_sigma_mps", "att_sigma_rp_rad", "att_sigma_yaw_rad", "max_dt_s",
             "max_gnss_latency_s", "quat_jitter", "quat_norm_var", "ahrs_offset_sigma_rp_rad",
-            "ahrs_offset_sigma_yaw_rad", "ahrs_offset_tau_s",
+            "ahrs_offset_sigma_yaw_rad", "ahrs_offset_tau_s", "baro_sigma_m",
         ]
         for name in positive:
             v = getattr(cfg, name)
             if not (math.isfinite(v) and v > 0.0):
                 raise ValueError(f"FilterConfig.{name} must be finite and > 0, got {v!r}")
         for name in ("acc_bias_rw", "awnb_rw", "gyro_bias_rw", "dop_hysteresis", "gap_acc_sigma_mps2",
-                     "gap_rate_sigma_radps"):
+                     "gap_rate_sigma_radps", "baro_bias_rw"):
             v = getattr(cfg, name)
             if not (math.isfinite(v) and v >= 0.0):
                 raise ValueError(f"FilterConfig.{name} must be finite and >= 0, got {v!r}")
@@ -415,8 +430,11 @@ class NavFilter:
             b = {"base": list(range(M.N_STATE))}
             if c.ahrs_offset:
                 b["offset"] = list(range(M.AHRS_O.start, M.AHRS_O.stop))
+            end = size - 1 if c.baro else size
             if c.gyro_drift:
-                b["drift"] = list(range(size - 3, size))
+                b["drift"] = list(range(end - 3, end))
+            if c.baro:
+                b["baro"] = [size - 1]
             return b
 
         ob, nb = blocks(old, self._n), blocks(cfg, n)
@@ -430,6 +448,10 @@ class NavFilter:
         if "drift" in nb and "drift" not in ob:
             d = nb["drift"]
             P[d, d] = cfg.init_gyro_drift_sigma_radps2**2
+        if "baro" in nb and "baro" not in ob:
+            P[n - 1, n - 1] = 1.0  # a placeholder (uncorrelated, m^2): the next reading starts it (update_baro)
+        if "baro" not in ob or "baro" not in nb:
+            self._baro_ready = False
         self._x, self._P = x, P  # the noise tables follow at the next predict (the setter clears _q_dt)
 
     @property
@@ -472,6 +494,7 @@ class NavFilter:
             "rejected_imu": self.rejected_imu,
             "rejected_gnss": self.rejected_gnss,
             "rejected_attitude": self.rejected_attitude,
+            "rejected_baro": self.rejected_baro,
             "imu_gaps": self.imu_gaps,
             "imu_short_gaps": self.imu_short_gaps,
             "faults": self.faults,
@@ -530,6 +553,12 @@ class NavFilter:
             d[M.AHRS_O] = self._offset_var(cfg)
         if self._gd is not None:
             d[self._gd] = cfg.init_gyro_drift_sigma_radps2**2
+        if self._ib >= 0:  # started from the next reading unless kept (update_baro); until then uncorrelated
+            if keep_biases and self._baro_ready:
+                d[self._ib] = cfg.baro_sigma_m**2 + cfg.init_pos_sigma_m**2
+            else:
+                d[self._ib] = 1.0  # a placeholder (uncorrelated, m^2): the next reading starts it
+                self._baro_ready = False
         d[M.POS] = cfg.init_pos_sigma_m**2
         d[M.VEL] = cfg.init_vel_sigma_mps**2
         d[M.ACC_B] = cfg.init_acc_bias_sigma_mps2**2
@@ -607,6 +636,8 @@ class NavFilter:
             Q[gd, gd] = qd * dt * i3
             Q[M.GYR_B, gd] = Q[gd, M.GYR_B] = qd * dt**2 / 2.0 * i3
             Q[M.GYR_B, M.GYR_B] += qd * dt**3 / 3.0 * i3
+        if self._ib >= 0:  # the barometer bias random walk
+            Q[self._ib, self._ib] = cfg.baro_bias_rw**2 * dt
         self._Q_base = Q
         self._q_att = 0.25 * qg * dt
         self._jit_minus_att = cfg.quat_jitter - self._q_att
@@ -707,6 +738,8 @@ class NavFilter:
                     jit[M.AHRS_O, M.AHRS_O] = self._Q_base[M.AHRS_O, M.AHRS_O]
                 if self._gd is not None:  # the drift rate's noise, additive as well
                     jit[self._gd, self._gd] = self._Q_base[self._gd, self._gd]
+                if self._ib >= 0:  # the barometer bias random walk, additive (it enters no other state)
+                    jit[self._ib, self._ib] = self._Q_base[self._ib, self._ib]
                 x_new, P_new = predict_augmented(x, P, fa, self._Qn, self._sp_aug_pred, M.state_mean, None, jit)
             else:
 
@@ -1072,6 +1105,54 @@ class NavFilter:
             return FusionReport("attitude", t, res.innovation, res.S, res.nis, False, "gate", self.mode)
         self._commit(res.x.copy(), res.P)
         return FusionReport("attitude", t, res.innovation, res.S, res.nis, True, "", self.mode)
+
+    def update_baro(self, baro: BaroSample, *, gate_nis: float | None = None) -> FusionReport:
+        """Fuse a barometer reading (not in the paper): y = -p_d + b, b the bias state (docs/estimator.md
+        "Barometer"). Needs ``FilterConfig.baro``. The first reading after a start (or after the state was
+        switched on) starts the bias instead, exactly: b = y + p_d with its covariance, so that reading carries
+        no height information (reason "bias start"). Rejected and counted: NaN (reason "non-finite"); a
+        filter without the state gives reason "absent"."""
+        t = int(baro.t_us)
+        if not self._initialized:
+            return self._empty_report("baro", t, "not initialised")
+        ib = self._ib
+        if ib < 0:
+            return self._empty_report("baro", t, "absent")
+        z = float(baro.alt_m)
+        if not math.isfinite(z):
+            self.rejected_baro += 1
+            self.last_rejection = "baro: non-finite altitude"
+            return self._empty_report("baro", t, "non-finite")
+        r = self.config.baro_sigma_m**2
+        if not self._baro_ready:
+            x, P = self._x.copy(), self._P.copy()
+            x[ib] = z + x[2]  # b = y + p_d, linear: its covariance is exact
+            row = P[2].copy()
+            row[ib] = P[2, 2] + r
+            P[ib, :] = row
+            P[:, ib] = row
+            self._x, self._P = x, P
+            self._baro_ready = True
+            return self._empty_report("baro", t, "bias start")
+
+        def hx(X: FloatArray) -> FloatArray:
+            out: FloatArray = (X[:, ib] - X[:, 2])[:, None]
+            return out
+
+        try:
+            res = self._update(hx, np.array([z]), np.array([[r]]), "update baro")
+        except FilterFault:
+            self.faults += 1
+            raise
+        if gate_nis is not None and not res.nis <= gate_nis:
+            return FusionReport("baro", t, res.innovation, res.S, res.nis, False, "gate", self.mode)
+        self._commit(res.x.copy(), res.P)
+        return FusionReport("baro", t, res.innovation, res.S, res.nis, True, "", self.mode)
+
+    @property
+    def baro_bias_m(self) -> float:
+        """The barometer bias estimate (pressure altitude of the NED origin, m); NaN before it has started."""
+        return float(self._x[self._ib]) if (self._ib >= 0 and self._baro_ready) else math.nan
 
     # ------------------------------------------------------------------ output
     def state(self) -> NavState:

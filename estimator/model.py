@@ -16,8 +16,11 @@ GYR_B  16:19     omega_b, gyro random-walk bias, body, rad/s (eqs. 17, 19-20)
 AHRS_O 19:22     optional (``FilterConfig.ahrs_offset``, not in the paper): the slowly varying offset
                  of the IMU's own attitude output, body-frame small angles, rad (first-order
                  Gauss-Markov); present only in a filter built with it (22 states)
-GYR_D  last 3    optional (``FilterConfig.gyro_drift``, not in the paper): the drift rate of the gyro
+GYR_D  3 columns optional (``FilterConfig.gyro_drift``, not in the paper): the drift rate of the gyro
                  bias, body, rad/s^2 (omega_b' = d, d a random walk); after AHRS_O when both are present
+BARO_B 1 column  optional (``FilterConfig.baro``, not in the paper): the barometer bias b, m (the pressure
+                 altitude of the NED origin, y_baro = -p_d + b; a random walk); the very last state, after
+                 GYR_D when both are present (then GYR_D is the 3 before it)
 ====== ========= ======================================================================
 
 Process noise rows of the augmented form (``NOISE_*``, 15 columns): accelerometer white noise

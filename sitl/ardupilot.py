@@ -488,6 +488,10 @@ class TrackScore:
     # passed the 99 % radius of the sigma sent with them (3.03 sigma per axis, 2 dof; the sigma as the autopilot
     # took it: ArduPilot's VISP.PErr, PX4's visual-odometry variance); ~1 % when honest
     overconfident_share: float = math.nan
+    # the vertical: the down error over the window less its mean over the PRE_WINDOW_S before it (GNSS good),
+    # so the constant offset of the two frames' heights is not counted; what the outage adds (m)
+    vert_drift_rms_m: float = math.nan
+    vert_drift_max_m: float = math.nan
 
 
 @dataclass
@@ -553,10 +557,16 @@ def _track_score(truth: Track, tr: Track, w0: float, w1: float) -> TrackScore:
         ok = np.isfinite(s_w) & np.isfinite(err[inw]) & (s_w > 0)
         if ok.any():
             over = float(np.mean(err[inw][ok] > RADIUS_99_PER_SIGMA * s_w[ok]))
+    v_rms = v_max = math.nan
+    pre = (tr.t_s >= w0 - PRE_WINDOW_S) & (tr.t_s < w0)
+    if pre.any() and inw.any():
+        err_d = tr.ned_m[:, 2] - np.interp(tr.t_s, truth.t_s, truth.ned_m[:, 2])
+        drift = err_d[inw] - float(np.mean(err_d[pre]))
+        v_rms, v_max = float(np.sqrt(np.mean(drift ** 2))), float(np.max(np.abs(drift)))
     return TrackScore(rms_m=float(np.sqrt(np.mean(e_w ** 2))), max_m=float(np.max(e_w)),
                       end_m=float(e_w[-1]), return_jump_m=jump,
                       return_max_m=float(np.max(err[ret])) if ret.any() else math.nan, sigma_end_m=sig,
-                      overconfident_share=over)
+                      overconfident_share=over, vert_drift_rms_m=v_rms, vert_drift_max_m=v_max)
 
 
 def score_flight(sc: ApScenario, live: Live, tracks: dict[str, Track], *, baseline: bool,
@@ -660,13 +670,15 @@ def table(s: FlightScore) -> str:
     rows = [f"{s.scenario} ({s.ekf_name + (' alone' if s.baseline else ' + companion')}, speed-up {s.speedup:g}); "
             f"window {s.window_s[0]:.1f}-{s.window_s[1]:.1f} s",
             "| track | RMS over window (m) | max (m) | at window end (m) | jump at return (m) | "
-            "max in 20 s after (m) | sigma sent at end (m) | error beyond the sent 99 % radius |",
-            "|---|---:|---:|---:|---:|---:|---:|---:|"]
+            "max in 20 s after (m) | sigma sent at end (m) | error beyond the sent 99 % radius | "
+            "vertical drift RMS / max (m) |",
+            "|---|---:|---:|---:|---:|---:|---:|---:|---:|"]
     for name, t in ((s.ekf_name, s.ekf3), ("companion", s.companion)):
         if t is not None:
             over = "-" if not math.isfinite(t.overconfident_share) else f"{100 * t.overconfident_share:.0f} %"
             rows.append(f"| {name} | {f(t.rms_m)} | {f(t.max_m)} | {f(t.end_m)} | {f(t.return_jump_m)} | "
-                        f"{f(t.return_max_m)} | {f(t.sigma_end_m)} | {over} |")
+                        f"{f(t.return_max_m)} | {f(t.sigma_end_m)} | {over} | "
+                        f"{f(t.vert_drift_rms_m)} / {f(t.vert_drift_max_m)} |")
     ekf = s.ekf_name
     fs = "none" if s.failsafe_t_s is None else (f"at {s.failsafe_t_s:.1f} s ({s.failsafe_t_s - s.window_s[0]:+.1f} s "
                                                 f"into the window, {ekf} error {f(s.ekf3_error_at_failsafe_m)} m): "

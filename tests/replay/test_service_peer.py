@@ -20,6 +20,7 @@ from pymavlink.dialects.v20 import ardupilotmega as mav2
 from companion.config import build_config
 from companion.service import Service
 from companion.signing import signing_timestamp
+from estimator.baro import pressure_pa
 from estimator.geodesy import Origin, geodetic_from_ned
 
 G = 9.80665
@@ -67,6 +68,12 @@ class Flight:
     # jammed like ArduPilot's SITL jammer with SIM_GPS1_VERR: inside the outage, one fix in three has good
     # quality figures, a position up to 200 m off and a velocity 2 m/s off (a fixed pseudo-random sequence)
     jam_like: bool = False
+    # the barometer (SCALED_PRESSURE at 10 Hz): the pressure altitude of the NED origin (None: no barometer),
+    # and what it reports in place of the pressure (hPa) inside ``baro_bad_us`` (e.g. 0, NaN)
+    baro_origin_alt_m: float | None = None
+    baro_bad_us: tuple[int, int] | None = None
+    baro_bad_hpa: float = 0.0
+    acc_z_error_mps2: float = 0.0  # added to the accelerometer's z inside the outage (a bias the filter never saw)
 
     def pos(self, t_us: int) -> np.ndarray:
         return np.array(self.vel_ned_mps) * (t_us - T0_US) * 1e-6
@@ -184,7 +191,8 @@ class Peer(asyncio.DatagramProtocol):
 
     def imu_msg(self, t_us: int) -> Any:
         if self.imu == "HIGHRES_IMU":
-            return self.mav.highres_imu_encode(t_us, 0.0, 0.0, -G, 0.0, 0.0, 0.0, 0, 0, 0, 0, 0, 0, 0, 0x3F)
+            az = -G + (self.flight.acc_z_error_mps2 if self.flight.in_outage(t_us) else 0.0)
+            return self.mav.highres_imu_encode(t_us, 0.0, 0.0, az, 0.0, 0.0, 0.0, 0, 0, 0, 0, 0, 0, 0, 0x3F)
         if self.imu == "SCALED_IMU":
             return self.mav.scaled_imu_encode(t_us // 1000, 0, 0, -1000, 0, 0, 0, 0, 0, 0)
         raise ValueError(self.imu)
@@ -228,6 +236,12 @@ class Peer(asyncio.DatagramProtocol):
             f = self.flight
             if not (f.gps_silent and f.in_outage(fix_t)):
                 self.send(self.gps_msg(fix_t))
+        f = self.flight
+        if k % 10 == 5 and f.baro_origin_alt_m is not None:
+            hpa = pressure_pa(f.baro_origin_alt_m - float(f.pos(t_us)[2])) / 100.0
+            if f.baro_bad_us is not None and f.baro_bad_us[0] <= t_us < f.baro_bad_us[1]:
+                hpa = f.baro_bad_hpa
+            self.send(self.mav.scaled_pressure_encode(t_us // 1000, hpa, 0.0, 2000))
 
 
 async def start_service(
