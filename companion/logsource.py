@@ -4,24 +4,36 @@
 
 - ArduPilot DataFlash ``.bin`` (through pymavlink's DFReader): ``IMU`` (instance 0) -> :class:`ImuSample`,
   ``ATT`` (degrees, Z-Y-X Euler) -> :class:`AttitudeSample`, ``GPS`` -> :class:`GnssGeodetic` on the boot
-  clock, merged with the receiver's accuracy record (``UBX3`` of Copter 3.3, ``GPA`` of newer firmware).
+  clock, merged with the receiver's accuracy record (``UBX3`` of Copter 3.3, ``GPA`` of newer firmware);
+  ``BARO`` (instance 0) ``Press`` -> ISA pressure altitude.
 - MAVLink telemetry ``.tlog`` (pymavlink), which is also the service's own flight record: ``HIGHRES_IMU``
   (else ``SCALED_IMU``, else ArduPilot's ``RAW_IMU``), ``ATTITUDE`` (else ``ATTITUDE_QUATERNION``),
-  ``GPS_RAW_INT``, ``GPS_GLOBAL_ORIGIN`` -> ``origin``, ``HEARTBEAT`` -> ``autopilot``.
+  ``GPS_RAW_INT``, ``GPS_GLOBAL_ORIGIN`` -> ``origin``, ``HEARTBEAT`` -> ``autopilot``, ``SCALED_PRESSURE``
+  (the autopilot's first barometer; not ``SCALED_PRESSURE2/3``) -> ISA pressure altitude.
 - PX4 ``.ulg`` through pyulog (topics ``sensor_combined``, ``vehicle_gps_position``/``sensor_gps``,
-  ``vehicle_attitude``), and the folder of CSV files that pyulog's ``ulog2csv`` writes (pass the folder
-  or any one of its ``*_sensor_combined_0.csv`` files). Both run the same conversion; the data folder
-  has no .ulg, so the .ulg path is tested on a small ULog that the test writes (ULog format v1).
-- A plain CSV of IMU samples (see :data:`CSV_TIME_COLUMNS` and :data:`CSV_IMU_COLUMNS`).
+  ``vehicle_attitude``, and ``vehicle_air_data`` where ``sensor_combined`` has no barometer), and the folder
+  of CSV files that pyulog's ``ulog2csv`` writes (pass the folder or any one of its
+  ``*_sensor_combined_0.csv`` files). Both run the same conversion; the data folder has no .ulg, so the
+  .ulg path is tested on a small ULog that the test writes (ULog format v1).
+- Paul Riseborough's InertialNav replay sets (``.zip`` of whitespace-separated text files, column meanings
+  from that repository's reader ``code/main_closed_loop_float.cpp``): ``IMU.txt``, ``GPS.txt`` (velocities
+  from ``GPSraw.txt`` where the set has it), ``ATT.txt`` (degrees, Z-Y-X Euler), ``NTUN.txt`` -> barometer.
+- A plain CSV of IMU samples (see :data:`CSV_TIME_COLUMNS` and :data:`CSV_IMU_COLUMNS`), optionally with a
+  barometer column (:data:`CSV_BARO_COLUMN`).
 
 Times: every ``t_us`` is the source's own sample clock (the autopilot's boot time for ArduPilot and PX4
-logs). Body frame FRD, specific force in m/s^2, rates in rad/s, as in ``estimator.types``.
+logs). Body frame FRD, specific force in m/s^2, rates in rad/s, as in ``estimator.types``. The barometer is
+a height, up, in m, with an arbitrary offset (:class:`BaroSample`): ISA pressure altitude where the log has
+the pressure, else the height the autopilot logged (PX4's ``baro_alt_meter``, standard atmosphere too; the
+InertialNav sets' baro height, relative to take-off on the ArduPilot sets).
 
-Bad records (non-finite values, unparsable bytes) are skipped and counted in ``LogData.rejected``;
-a file that cannot be read at all raises :class:`LogError` with the reason.
+Bad records (non-finite values, unparsable bytes, zero pressures, barometer times that do not increase)
+are skipped and counted in ``LogData.rejected``; a file that cannot be read at all raises :class:`LogError`
+with the reason. A format or file without a barometer says so in ``LogData.notes``.
 
 The arrays (``imu_t_us``, ``imu_acc_body_mps2``, ``imu_gyro_body_radps``, ...) are the primary storage so
-that analyses stay vectorised; ``log.imu`` and ``log.attitude`` build the sample lists on first use.
+that analyses stay vectorised; ``log.imu``, ``log.attitude`` and ``log.baro`` build the sample lists on
+first use.
 """
 
 from __future__ import annotations
@@ -33,6 +45,8 @@ import math
 import os
 import re
 import warnings
+import zipfile
+import zlib
 from collections.abc import Iterable, Iterator
 from dataclasses import dataclass, field
 from functools import cached_property
@@ -41,9 +55,10 @@ from typing import Any
 
 import numpy as np
 
+from estimator.baro import pressure_altitude_m
 from estimator.geodesy import Origin
 from estimator.quaternion import quat_from_euler_zyx
-from estimator.types import NAN, AttitudeSample, FixType, FloatArray, GnssGeodetic, ImuSample
+from estimator.types import NAN, AttitudeSample, BaroSample, FixType, FloatArray, GnssGeodetic, ImuSample
 
 IntArray = np.ndarray[Any, np.dtype[np.int64]]
 
@@ -74,9 +89,13 @@ CSV_IMU_COLUMNS: dict[str, tuple[tuple[str, ...], tuple[str, ...]]] = {
     "acc": (("acc_x_mps2", "acc_y_mps2", "acc_z_mps2"), ("acc_x", "acc_y", "acc_z")),
     "gyro": (("gyro_x_radps", "gyro_y_radps", "gyro_z_radps"), ("gyro_x", "gyro_y", "gyro_z")),
 }
+# Plain CSV, optional: barometric height (m, up, any offset) in the IMU rows; a ``nan`` cell is a row
+# without a barometer reading.
+CSV_BARO_COLUMN = "baro_alt_m"
 
 G0_MPS2 = 9.80665  # MAVLink SCALED_IMU milli-g
 _UNIX_US_THRESHOLD = 10**15  # a time field above this (31.7 years) is Unix time, not boot time
+_T_US_LIMIT = 2.0**62  # |t_us| beyond this (146,000 years) is no time at all, and would overflow int64
 
 _MAV_AUTOPILOT = {3: "ardupilot", 12: "px4"}
 
@@ -105,7 +124,7 @@ class LogData:
     """What one flight log holds, as the estimator's types (see the module docstring for conventions)."""
 
     path: Path
-    source_format: str  # "bin", "tlog", "ulg", "ulog-csv", "csv"
+    source_format: str  # "bin", "tlog", "ulg", "ulog-csv", "inertialnav", "csv"
     imu_t_us: IntArray
     imu_acc_body_mps2: FloatArray  # (N, 3)
     imu_gyro_body_radps: FloatArray  # (N, 3)
@@ -119,6 +138,9 @@ class LogData:
     counts: dict[str, int] = field(default_factory=dict)  # records seen per message type / topic
     rejected: dict[str, int] = field(default_factory=dict)  # records skipped, by reason
     notes: list[str] = field(default_factory=list)
+    # barometer: strictly increasing times on the IMU's clock, height up (m, arbitrary offset; see BaroSample)
+    baro_t_us: IntArray = field(default_factory=lambda: np.zeros(0, dtype=np.int64))
+    baro_alt_m: FloatArray = field(default_factory=lambda: np.zeros(0))
 
     @cached_property
     def imu(self) -> list[ImuSample]:
@@ -130,6 +152,10 @@ class LogData:
     @cached_property
     def attitude(self) -> list[AttitudeSample]:
         return [AttitudeSample(int(t), q) for t, q in zip(self.att_t_us, self.att_q_ned_from_body_wxyz, strict=True)]
+
+    @cached_property
+    def baro(self) -> list[BaroSample]:
+        return [BaroSample(int(t), float(a)) for t, a in zip(self.baro_t_us, self.baro_alt_m, strict=True)]
 
     def imu_arrays(self, window_us: tuple[int, int] | None = None) -> tuple[IntArray, FloatArray, FloatArray]:
         """(t_us, acc_body_mps2, gyro_body_radps) restricted to ``start <= t_us < end`` when given."""
@@ -147,6 +173,7 @@ class LogData:
             f"imu {len(self.imu_t_us)} ({span(self.imu_t_us)})",
             f"attitude {len(self.att_t_us)}",
             f"gnss {len(self.gnss)}",
+            f"baro {len(self.baro_t_us)}",
             f"origin {'yes' if self.origin else 'no'}",
         ]
         if self.window_us:
@@ -170,12 +197,14 @@ def read_log(path: str | Path) -> LogData:
         return _read_tlog(p)
     if suffix == ".ulg":
         return _read_ulg(p)
+    if suffix == ".zip":
+        return _read_inertialnav_zip(p)
     if suffix == ".csv":
         m = re.match(r"(.*)_sensor_combined_\d+\.csv$", p.name)
         if m:
             return _read_px4_csv_folder(p.parent, m.group(1))
         return _read_plain_csv(p)
-    raise LogError(f"{p}: unknown log type {suffix!r} (expected .bin, .tlog, .ulg, .csv or a PX4 CSV folder)")
+    raise LogError(f"{p}: unknown log type {suffix!r} (expected .bin, .tlog, .ulg, .zip, .csv or a PX4 CSV folder)")
 
 
 # ----------------------------------------------------------------------------------------------------
@@ -204,6 +233,55 @@ def _nan_if(value: float, unknown: float) -> float:
     return NAN if value == unknown else float(value)
 
 
+def _count(rejected: dict[str, int], reason: str, n: int) -> None:
+    if n:
+        rejected[reason] = rejected.get(reason, 0) + int(n)
+
+
+def _baro_from_pressure(press_pa: FloatArray, rejected: dict[str, int]) -> FloatArray:
+    """ISA pressure altitude (m) of each static pressure (Pa). A zero pressure (an absent or failed sensor)
+    or one outside ``estimator.baro``'s 10-120 kPa is counted here and comes back as ``-inf``, which
+    :func:`_baro_arrays` drops without counting it again; a NaN pressure is left for it to count."""
+    p = np.asarray(press_pa, dtype=np.float64).reshape(-1)
+    zero = p == 0.0
+    alt = np.array([pressure_altitude_m(float(x)) for x in p], dtype=np.float64).reshape(-1)
+    out_of_range = np.isfinite(p) & ~zero & ~np.isfinite(alt)
+    _count(rejected, "baro_zero_pressure", int(zero.sum()))
+    _count(rejected, "baro_pressure_out_of_range", int(out_of_range.sum()))
+    alt[zero | out_of_range] = -np.inf  # a marker: dropped, already counted
+    return alt
+
+
+def _baro_arrays(t_us: FloatArray, alt_m: FloatArray, rejected: dict[str, int]) -> tuple[IntArray, FloatArray]:
+    """Barometer samples kept in file order: finite, each later than every sample kept before it.
+
+    Non-finite times or heights count as ``baro_non_finite`` (the ``-inf`` marker of
+    :func:`_baro_from_pressure` is dropped uncounted); a time at or before the latest kept one counts as
+    ``baro_time_not_increasing``. Not sorted: a barometer stamp that runs backwards is a fault to show,
+    not an order to repair.
+    """
+    t = np.asarray(t_us, dtype=np.float64).reshape(-1)
+    a = np.asarray(alt_m, dtype=np.float64).reshape(-1)
+    marked = a == -np.inf
+    ok = _usable_time(t) & np.isfinite(a)
+    _count(rejected, "baro_non_finite", int((~ok & ~marked).sum()))
+    t_int = np.rint(t[ok]).astype(np.int64)
+    a = a[ok]
+    if len(t_int) > 1:
+        latest = np.maximum.accumulate(t_int)
+        keep = np.concatenate(([True], t_int[1:] > latest[:-1]))
+        _count(rejected, "baro_time_not_increasing", int((~keep).sum()))
+        t_int, a = t_int[keep], a[keep]
+    return t_int, np.ascontiguousarray(a)
+
+
+def _usable_time(t_us: FloatArray) -> np.ndarray[Any, np.dtype[np.bool_]]:
+    """Finite times that fit int64 microseconds (a damaged field can hold 1e300)."""
+    t = np.asarray(t_us, dtype=np.float64)
+    with np.errstate(invalid="ignore"):
+        return np.isfinite(t) & (np.abs(t) < _T_US_LIMIT)
+
+
 def _finite_rows(*arrays: FloatArray) -> np.ndarray[Any, np.dtype[np.bool_]]:
     ok = np.ones(len(arrays[0]), dtype=bool)
     if not len(ok):
@@ -226,9 +304,12 @@ def _build(
     counts: dict[str, int],
     rejected: dict[str, int],
     notes: list[str],
+    baro_rows: list[tuple[float, float]],
+    baro_source: str,
 ) -> LogData:
-    """Assemble the arrays; ``imu_rows`` are (t_us, ax, ay, az, gx, gy, gz)."""
+    """Assemble the arrays; ``imu_rows`` are (t_us, ax, ay, az, gx, gy, gz), ``baro_rows`` (t_us, alt_m)."""
     imu = np.asarray(imu_rows, dtype=np.float64).reshape(-1, 7)
+    baro = np.asarray(baro_rows, dtype=np.float64).reshape(-1, 2)
     return _assemble(
         p,
         source_format,
@@ -243,6 +324,8 @@ def _build(
         counts=counts,
         rejected=rejected,
         notes=notes,
+        baro=(baro[:, 0], baro[:, 1]),
+        baro_source=baro_source,
     )
 
 
@@ -261,16 +344,20 @@ def _assemble(
     counts: dict[str, int],
     rejected: dict[str, int],
     notes: list[str],
+    baro: tuple[FloatArray, FloatArray] | None,
+    baro_source: str,
     allow_nan_channel: bool = False,
 ) -> LogData:
+    """The log's arrays, cleaned. ``baro`` is (t_us, alt_m) as read, ``None`` when the file has none;
+    ``baro_source`` names what was looked for, for the note when nothing usable is found."""
     if allow_nan_channel:  # a plain CSV may carry only accelerometers or only gyros
         ok = (
-            np.isfinite(imu_t)
+            _usable_time(imu_t)
             & (np.all(np.isfinite(acc), axis=1) | np.all(np.isnan(acc), axis=1))
             & (np.all(np.isfinite(gyro), axis=1) | np.all(np.isnan(gyro), axis=1))
         )
     else:
-        ok = _finite_rows(imu_t, acc, gyro)
+        ok = _finite_rows(acc, gyro) & _usable_time(imu_t)
     if not ok.all():
         rejected["imu_non_finite"] = rejected.get("imu_non_finite", 0) + int((~ok).sum())
     imu_t_us = np.rint(imu_t[ok]).astype(np.int64)
@@ -281,7 +368,7 @@ def _assemble(
         imu_t_us, acc, gyro = imu_t_us[order], acc[order], gyro[order]
     if len(att_q):
         norm = np.linalg.norm(att_q, axis=1)
-        okq = _finite_rows(att_t, att_q) & (norm > 0.5) & (norm < 1.5)
+        okq = _finite_rows(att_q) & _usable_time(att_t) & (norm > 0.5) & (norm < 1.5)
         if not okq.all():
             rejected["attitude_invalid"] = rejected.get("attitude_invalid", 0) + int((~okq).sum())
         att_t_us = np.rint(att_t[okq]).astype(np.int64)
@@ -291,6 +378,9 @@ def _assemble(
         att_q = np.zeros((0, 4))
     if not len(imu_t_us) and not gnss:
         raise LogError(f"{p}: no usable IMU or GPS records (rejected: {rejected or 'none'})")
+    baro_t_us, baro_alt_m = (np.zeros(0, np.int64), np.zeros(0)) if baro is None else _baro_arrays(*baro, rejected)
+    if not len(baro_t_us):
+        notes.append(f"no barometer: no usable {baro_source} in this log")
     window_us, static_us = _windows_for(_log_key(p))
     if origin is None:
         origin = _first_3d_fix_origin(gnss, window_us)
@@ -310,6 +400,8 @@ def _assemble(
         counts=counts,
         rejected=rejected,
         notes=notes,
+        baro_t_us=baro_t_us,
+        baro_alt_m=baro_alt_m,
     )
 
 
@@ -367,8 +459,11 @@ def _dataflash_from(p: Path, mlog: Any) -> LogData:
     att_rows: list[tuple[float, float, float, float]] = []
     gps_rows: list[dict[str, Any]] = []
     acc_by_key: dict[tuple[int, int], tuple[float, float, float, float]] = {}  # (time_us, inst) -> hAcc...
+    baro_t: list[float] = []
+    baro_value: list[float] = []  # Press (Pa), or Alt (m) where the format has no Press
+    baro_has_press = True
     last_imu_us = -1
-    wanted = ["IMU", "ATT", "GPS", "UBX3", "GPA", "MSG"]
+    wanted = ["IMU", "ATT", "GPS", "UBX3", "GPA", "MSG", "BARO"]
     firmware = ""
     chatter = io.StringIO()  # DFReader prints "bad msg at offset ..." for each damaged record
     while True:
@@ -411,6 +506,17 @@ def _dataflash_from(p: Path, mlog: Any) -> LogData:
                     float(d["sAcc"]),
                     NAN,
                 )
+            elif kind == "BARO":  # the first barometer; BAR2/BAR3 (Copter 3.3) or I > 0 are the others
+                if int(d.get("I", d.get("Instance", 0))) != 0:
+                    continue
+                health = d.get("Health", d.get("H"))
+                if health is not None and int(health) == 0:
+                    _count(rejected, "baro_unhealthy", 1)
+                    continue
+                baro_has_press = "Press" in d
+                t_us, value = _df_time_us(d), float(d["Press"] if baro_has_press else d["Alt"])
+                baro_t.append(float(t_us))
+                baro_value.append(value)
             elif kind == "GPA":
                 acc_by_key[(int(d["TimeUS"]), int(d.get("I", 0)))] = (
                     float(d["HAcc"]),
@@ -456,9 +562,17 @@ def _dataflash_from(p: Path, mlog: Any) -> LogData:
         a = np.asarray(att_rows, dtype=np.float64)
         att_t = [int(t) for t in a[:, 0]]
         att_q = quat_from_euler_zyx(np.radians(a[:, 1:4]))  # ATT: degrees, Z-Y-X
+    # Press, as the autopilot streams it (SCALED_PRESSURE) and the service reads it live, rather than Alt:
+    # Alt is relative to the ground calibration and scaled by the ground temperature, not ISA
+    if baro_has_press:
+        baro_heights = _baro_from_pressure(np.asarray(baro_value), rejected)
+    else:
+        notes.append("BARO has no Press field: the barometer is its Alt (m above its ground calibration)")
+        baro_heights = np.asarray(baro_value, dtype=np.float64)
     return _build(
         p, "bin", imu_rows, att_t, att_q, gnss,
         origin=None, autopilot="ardupilot", counts=counts, rejected=rejected, notes=notes,
+        baro_rows=list(zip(baro_t, baro_heights.tolist(), strict=True)), baro_source="BARO (instance 0) record",
     )  # fmt: skip
 
 
@@ -605,6 +719,7 @@ def _tlog_from(p: Path, records: Iterator[tuple[Any, float]], notes: list[str]) 
     att_euler: list[tuple[float, float, float, float]] = []
     att_quat: list[tuple[float, float, float, float, float]] = []
     gps: list[tuple[Any, float]] = []
+    baro: list[tuple[float, float]] = []  # (t_us, press_abs hPa) of SCALED_PRESSURE
     offsets_us: list[float] = []  # record time minus message time, from the IMU stream
     origin: Origin | None = None
     autopilot: str | None = None
@@ -628,6 +743,8 @@ def _tlog_from(p: Path, records: Iterator[tuple[Any, float]], notes: list[str]) 
             att_quat.append((msg.time_boot_ms * 1000, msg.q1, msg.q2, msg.q3, msg.q4))
         elif kind == "GPS_RAW_INT":
             gps.append((msg, rec_us))
+        elif kind == "SCALED_PRESSURE":  # the first barometer (SCALED_PRESSURE2/3 are the others)
+            baro.append((msg.time_boot_ms * 1000.0, float(msg.press_abs)))
         elif kind == "GPS_GLOBAL_ORIGIN" and origin is None:
             origin = Origin.from_deg(msg.latitude * 1e-7, msg.longitude * 1e-7, msg.altitude * 1e-3)
         elif kind == "HEARTBEAT" and autopilot is None and msg.autopilot in _MAV_AUTOPILOT:
@@ -703,9 +820,12 @@ def _tlog_from(p: Path, records: Iterator[tuple[Any, float]], notes: list[str]) 
         notes.append("GPS_RAW_INT has no vertical velocity: vel_ned_mps[2] is NaN")
     if not imu_rows and not gnss:
         raise LogError(f"{p}: no IMU or GPS messages in this telemetry log")
+    b = np.asarray(baro, dtype=np.float64).reshape(-1, 2)
+    baro_alt = _baro_from_pressure(b[:, 1] * 100.0, rejected)  # hPa -> Pa -> ISA pressure altitude
     return _build(
         p, "tlog", imu_rows, att_t, att_q, gnss,
         origin=origin, autopilot=autopilot, counts=counts, rejected=rejected, notes=notes,
+        baro_rows=list(zip(b[:, 0].tolist(), baro_alt.tolist(), strict=True)), baro_source="SCALED_PRESSURE",
     )  # fmt: skip
 
 
@@ -713,7 +833,8 @@ def _tlog_from(p: Path, records: Iterator[tuple[Any, float]], notes: list[str]) 
 # PX4: .ulg (pyulog) and pyulog's CSV export
 
 Topics = dict[str, dict[str, FloatArray]]
-_PX4_TOPICS = ("sensor_combined", "vehicle_attitude", "vehicle_gps_position", "sensor_gps")
+_PX4_TOPICS = ("sensor_combined", "vehicle_attitude", "vehicle_gps_position", "sensor_gps", "vehicle_air_data")
+_PX4_RELATIVE_TIMESTAMP_INVALID = 2**31 - 1  # PX4's RELATIVE_TIMESTAMP_INVALID: no such sample in this row
 
 
 def _read_ulg(p: Path) -> LogData:
@@ -800,7 +921,39 @@ def _from_px4_topics(p: Path, fmt: str, topics: Topics, notes: list[str]) -> Log
     return _assemble(
         p, fmt, imu_t, acc, gyro, att_t, att_q, gnss,
         origin=None, autopilot="px4", counts=counts, rejected=rejected, notes=notes,
+        baro=_px4_baro(sc, topics.get("vehicle_air_data"), notes),
+        baro_source="baro_alt_meter in sensor_combined or vehicle_air_data",
     )  # fmt: skip
+
+
+def _px4_baro(
+    sc: dict[str, FloatArray], air: dict[str, FloatArray] | None, notes: list[str]
+) -> tuple[FloatArray, FloatArray] | None:
+    """(t_us, baro_alt_meter) of the vehicle's barometer: ``sensor_combined``'s (PX4 up to 1.9), else the
+    ``vehicle_air_data`` topic (which replaced it), stamped with the sample's own time."""
+    alt = _col(sc, "baro_alt_meter", "baro_alt_meter[0]")
+    if alt is not None:
+        if "baro_timestamp_relative" in sc:  # us relative to the row's timestamp (the gyro's)
+            rel = sc["baro_timestamp_relative"]
+            present = rel != _PX4_RELATIVE_TIMESTAMP_INVALID
+            t = sc["timestamp"] + rel
+        elif "baro_timestamp[0]" in sc:  # older layout: absolute us, 0 before the first sample
+            t = sc["baro_timestamp[0]"]
+            present = t != 0
+        else:
+            t = sc["timestamp"]
+            present = np.ones(len(t), dtype=bool)
+        t, alt = t[present], alt[present]
+        # each sample repeats in every IMU-rate row until the next one arrives: keep its first row only
+        first = np.concatenate(([True], (t[1:] != t[:-1]) | (alt[1:] != alt[:-1]))) if len(t) else np.ones(0, bool)
+        if len(t):
+            notes.append(f"barometer: {int(first.sum())} distinct samples in {len(first)} sensor_combined rows")
+        return t[first], alt[first]
+    if air is not None and "baro_alt_meter" in air:
+        t = air.get("timestamp_sample", air["timestamp"])
+        t = np.where(t > 0, t, air["timestamp"])  # timestamp_sample 0 = not filled in
+        return t, air["baro_alt_meter"]
+    return None
 
 
 def _px4_gnss(gp: dict[str, FloatArray], rejected: dict[str, int]) -> list[GnssGeodetic]:
@@ -851,6 +1004,117 @@ def _px4_gnss(gp: dict[str, FloatArray], rejected: dict[str, int]) -> list[GnssG
 
 
 # ----------------------------------------------------------------------------------------------------
+# Paul Riseborough's InertialNav replay sets: a zip of whitespace-separated text tables, times in ms
+
+# (file, fewest columns) that the reader uses; 0-based column indices as in the repository's own reader,
+# code/main_closed_loop_float.cpp (readIMUData, readGpsData, readAhrsData, readAirData)
+_INAV_FILES = {"IMU.txt": 8, "GPS.txt": 13, "GPSraw.txt": 7, "ATT.txt": 5, "NTUN.txt": 9}
+_INAV_NTUN_BARO_COL = 8  # readAirData: baroHgt = tempAds[8] (column 7 is equivalent airspeed)
+# what zipfile raises on damaged, truncated, encrypted or oddly compressed archives
+_ZIP_ERRORS = (zipfile.BadZipFile, zipfile.LargeZipFile, zlib.error, EOFError, OSError, NotImplementedError,
+               RuntimeError, ValueError)  # fmt: skip
+
+
+def _read_inertialnav_zip(p: Path) -> LogData:
+    try:
+        with zipfile.ZipFile(p) as zf:
+            members = {Path(n).name: n for n in zf.namelist()}
+            raw = {name: zf.read(members[name]) for name in _INAV_FILES if name in members}
+    except _ZIP_ERRORS as exc:
+        raise LogError(f"{p}: not a readable zip archive: {exc}") from exc
+    missing = [n for n in ("IMU.txt", "GPS.txt") if n not in raw]
+    if missing:
+        raise LogError(f"{p}: not an InertialNav replay set (no {', '.join(missing)} in the archive)")
+    tables = {name: _inav_table(p, name, data) for name, data in raw.items()}
+    counts = {name: len(t) for name, t in tables.items()}
+    rejected: dict[str, int] = {}
+    # the PX4 sets (f450, swiss) carry GPSraw.txt and GPOSonboard.txt; the ArduCopter exports do not
+    px4 = "GPSraw.txt" in tables
+    notes = [f"InertialNav replay set ({'PX4' if px4 else 'ArduPilot'} export)"]
+
+    imu = tables["IMU.txt"]  # t_ms, t_ms, gyro x/y/z (rad/s), accel x/y/z (m/s^2)
+    gnss = _inav_gnss(tables["GPS.txt"], tables.get("GPSraw.txt"), rejected, notes)
+
+    att_t, att_q = np.zeros(0), np.zeros((0, 4))
+    att = tables.get("ATT.txt")  # t_ms, t_ms, roll, pitch, yaw (deg)
+    if att is not None and len(att):
+        usable = _usable_time(att[:, 0] * 1e3) & np.all(np.isfinite(att[:, 2:5]), axis=1)
+        _count(rejected, "attitude_invalid", int((~usable).sum()))
+        att = att[usable]
+    if att is not None and len(att):
+        later = np.concatenate(([True], att[1:, 0] > np.maximum.accumulate(att[:, 0])[:-1]))
+        if not later.all():
+            notes.append(f"ATT.txt: {int((~later).sum())} rows repeat an earlier time; dropped")
+            att = att[later]
+        if np.max(np.sum(np.radians(att[:, 2:5]) ** 2, axis=1)) <= 1.0 + 1e-6:
+            # f450: the "angles" are quaternion w, x, y times 180/pi (SOURCES.md); z is not in the file
+            notes.append("ATT.txt holds three quaternion components, not Euler angles: attitude not read")
+        else:
+            att_t, att_q = att[:, 0] * 1e3, quat_from_euler_zyx(np.radians(att[:, 2:5]))
+
+    baro = None
+    ntun = tables.get("NTUN.txt")  # t_ms, t_ms, 0 x5, equivalent airspeed (m/s), baro height (m), 0
+    if ntun is not None:
+        t_b, h_b = ntun[:, 0] * 1e3, ntun[:, _INAV_NTUN_BARO_COL]
+        if px4 and len(h_b):
+            # the PX4 exports write NTUN at every IMU row, holding the last baro value: keep each value's
+            # first row (the ArduCopter exports' NTUN is the 10 Hz record itself, whole)
+            first = np.concatenate(([True], h_b[1:] != h_b[:-1]))
+            notes.append(f"barometer: {int(first.sum())} samples in {len(first)} NTUN rows (held repeats dropped)")
+            t_b, h_b = t_b[first], h_b[first]
+        baro = (t_b, h_b)
+    return _assemble(
+        p, "inertialnav", imu[:, 0] * 1e3, imu[:, 5:8], imu[:, 2:5], att_t, att_q, gnss,
+        origin=None, autopilot="px4" if px4 else "ardupilot", counts=counts, rejected=rejected, notes=notes,
+        baro=baro, baro_source="NTUN.txt baro height",
+    )  # fmt: skip
+
+
+def _inav_table(p: Path, name: str, data: bytes) -> FloatArray:
+    try:
+        with warnings.catch_warnings():  # "input contained no data": an empty table is handled below
+            warnings.simplefilter("ignore", UserWarning)
+            table = np.loadtxt(io.StringIO(data.decode("ascii")), dtype=np.float64, ndmin=2)
+    except (ValueError, UnicodeDecodeError) as exc:
+        raise LogError(f"{p}: {name} is not a table of numbers: {exc}") from exc
+    if table.size == 0:
+        table = np.zeros((0, _INAV_FILES[name]))
+    if table.shape[1] < _INAV_FILES[name]:
+        raise LogError(f"{p}: {name} has {table.shape[1]} columns, fewer than the {_INAV_FILES[name]} expected")
+    return table
+
+
+def _inav_gnss(
+    gps: FloatArray, raw: FloatArray | None, rejected: dict[str, int], notes: list[str]
+) -> list[GnssGeodetic]:
+    """GPS.txt: t_ms, status, t_ms, 0, 0, 0, lat, lon (deg), height (m) twice, ground speed (m/s), course,
+    velocity down (m/s). GPSraw.txt (PX4 sets): t_ms, lat, lon, alt, velocity N/E/D (m/s), same rows.
+
+    The course is in degrees in the ArduCopter exports and in radians in the PX4 ones (SOURCES.md), whose
+    velocities are therefore taken from GPSraw. The ArduCopter exports' height is the autopilot's height
+    above home (RelAlt, which follows the baro), not a GNSS height. No DOP, accuracy or satellite count.
+    """
+    raw_by_ms = {} if raw is None else {float(r[0]): r for r in raw}
+    out: list[GnssGeodetic] = []
+    for r in gps:
+        if not (np.all(np.isfinite(r[6:9])) and _usable_time(r[0:1] * 1e3)[0]):
+            _count(rejected, "gps_non_finite", 1)
+            continue
+        if raw is None:
+            vel = _vel_from_course(float(r[10]), float(r[11]), float(r[12]))
+        else:
+            rr = raw_by_ms.get(float(r[0]))
+            vel = None if rr is None or not np.all(np.isfinite(rr[4:7])) else np.array(rr[4:7], dtype=np.float64)
+        out.append(GnssGeodetic(
+            t_us=round(float(r[0]) * 1e3), lat_deg=float(r[6]), lon_deg=float(r[7]), alt_m=float(r[8]),
+            vel_ned_mps=vel, fix_type=_fix_type(r[1]),
+        ))  # fmt: skip
+    if raw is None and out:
+        notes.append("GPS height is the autopilot's height above home (RelAlt), not MSL")
+    return out
+
+
+# ----------------------------------------------------------------------------------------------------
 # plain CSV of IMU samples
 
 
@@ -876,10 +1140,15 @@ def _read_plain_csv(p: Path) -> LogData:
         if quantity not in triplets:
             triplets[quantity] = np.full((n, 3), np.nan)
             notes.append(f"no {quantity} columns: {quantity} is NaN")
+    t_us = cols[t_col] * CSV_TIME_COLUMNS[t_col]
+    baro = None
+    if CSV_BARO_COLUMN in cols:
+        reading = ~np.isnan(cols[CSV_BARO_COLUMN])  # NaN: no reading in this row; +-inf: a bad one
+        baro = (t_us[reading], cols[CSV_BARO_COLUMN][reading])
     return _assemble(
-        p, "csv", cols[t_col] * CSV_TIME_COLUMNS[t_col], triplets["acc"], triplets["gyro"],
-        np.zeros(0), np.zeros((0, 4)), [],
-        origin=None, autopilot=None, counts={"rows": n}, rejected={}, notes=notes, allow_nan_channel=True,
+        p, "csv", t_us, triplets["acc"], triplets["gyro"], np.zeros(0), np.zeros((0, 4)), [],
+        origin=None, autopilot=None, counts={"rows": n}, rejected={}, notes=notes,
+        baro=baro, baro_source=f"{CSV_BARO_COLUMN} column", allow_nan_channel=True,
     )  # fmt: skip
 
 

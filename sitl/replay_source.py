@@ -225,13 +225,14 @@ def from_log(
     log = read_log(Path(path))
     autopilot: Autopilot = "px4" if log.autopilot == "px4" else "ardupilot"
     conv: Convention = "ardupilot" if autopilot == "ardupilot" else "wgs84"
-    imu, att, gnss = list(log.imu), list(log.attitude), list(log.gnss)
+    imu, att, gnss, baro = list(log.imu), list(log.attitude), list(log.gnss), list(log.baro)
     if window_only and log.window_us is not None:
         a, b = log.window_us
         # keep 1 s of lead-in before the usable window so the service can align
         imu = [s for s in imu if a - 1_000_000 <= s.t_us <= b]
         att = [s for s in att if a - 1_000_000 <= s.t_us <= b]
         gnss = [s for s in gnss if a - 1_000_000 <= s.t_us <= b]
+        baro = [s for s in baro if a - 1_000_000 <= s.t_us <= b]
     if not imu or not gnss:
         raise ValueError(f"{path}: no IMU or GNSS data in the usable window")
     origin = log.origin
@@ -253,6 +254,7 @@ def from_log(
         outages=windows_us,
         gnss_input_ned_m=_gnss_as_ned(origin, jammed, conv),
         gnss_truth=gnss,
+        baro=baro,  # the autopilot's barometer, never cut: it is the vertical aid through the outage
     )
 
 
@@ -287,9 +289,9 @@ def reference_from_gnss(gnss: list[GnssGeodetic], origin: Origin, conv: Conventi
 def load_source(
     source: str, *, outages_s: list[tuple[float, float]], seed: int, autopilot: Autopilot | None
 ) -> ReplayInput:
-    """A scenario name/TOML path, or a real log (.bin, .tlog, .ulg, CSV folder)."""
+    """A scenario name/TOML path, or a real log (.bin, .tlog, .ulg, InertialNav .zip, CSV folder)."""
     p = Path(source)
-    is_log = p.suffix.lower() in {".bin", ".tlog", ".ulg", ".csv"} or p.is_dir()
+    is_log = p.suffix.lower() in {".bin", ".tlog", ".ulg", ".zip", ".csv"} or p.is_dir()
     if is_log:
         if not outages_s:
             raise ValueError("a real log needs at least one --outage START:DURATION to cut the GNSS")

@@ -26,6 +26,7 @@ def _read_bytes(data: bytes, suffix: str) -> LogData | None:
             return None
     assert np.all(np.isfinite(log.imu_acc_body_mps2)) and np.all(np.isfinite(log.imu_gyro_body_radps))
     assert np.all(np.isfinite(log.att_q_ned_from_body_wxyz))
+    assert np.all(np.isfinite(log.baro_alt_m)) and np.all(np.diff(log.baro_t_us) > 0)
     return log
 
 
@@ -33,7 +34,7 @@ class TestHostileBytes:
     """Arbitrary bytes and corrupted real logs."""
 
     @settings(max_examples=40, deadline=None, suppress_health_check=[HealthCheck.too_slow])
-    @given(data=st.binary(max_size=4000), suffix=st.sampled_from([".tlog", ".bin", ".csv", ".ulg"]))
+    @given(data=st.binary(max_size=4000), suffix=st.sampled_from([".tlog", ".bin", ".csv", ".ulg", ".zip"]))
     def test_arbitrary_bytes(self, data: bytes, suffix: str) -> None:
         """Random bytes under any suffix: a LogError or (finite) data, no other exception."""
         _read_bytes(data, suffix)

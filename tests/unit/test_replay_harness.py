@@ -8,8 +8,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from estimator.baro import pressure_altitude_m
 from estimator.geodesy import Origin
-from estimator.types import AttitudeSample, FixType, GnssGeodetic, ImuSample
+from estimator.types import AttitudeSample, BaroSample, FixType, GnssGeodetic, ImuSample
 from sitl.replay import Received, _mav, build_timeline, gps_raw_int
 from sitl.replay_source import Reference, ReplayInput, check_outages_inside, jam_reports, parse_outage
 from sitl.scoring import Estimates, score, table
@@ -108,12 +109,56 @@ class TestAutopilotEncoding:
         assert kinds.count("GPS_RAW_INT") == 15
         assert kinds.count("HEARTBEAT") == 3 and kinds.count("SYSTEM_TIME") == 3
 
+    def test_baro_goes_out_as_scaled_pressure(self) -> None:
+        """ReplayInput.baro is streamed as SCALED_PRESSURE (hPa, time_boot_ms) that pymavlink decodes back to
+        the same ISA altitude within 1 cm, in time order with the rest."""
+        # GIVEN a 10 Hz barometer climbing from -300 m to 4000 m pressure altitude
+        imu = [ImuSample(i * 10_000, np.array([0.0, 0.0, -9.8]), np.zeros(3)) for i in range(300)]
+        alts = np.linspace(-300.0, 4000.0, 30)
+        baro = [BaroSample(5_000 + 100_000 * k, float(a)) for k, a in enumerate(alts)]
+        inp = _input(imu, [], [])
+        inp.baro = baro
+        # WHEN the timeline is built and its SCALED_PRESSURE packed and parsed again
+        mav = _mav()
+        tl = build_timeline(inp, mav)
+        sent = [(t, m) for t, m in tl if m.get_type() == "SCALED_PRESSURE"]
+        back = [_mav().parse_buffer(m.pack(mav))[0] for _, m in sent]
+        # THEN every sample is there, stamped in ms of the same clock, at the same altitude
+        assert [t for t, _ in sent] == [b.t_us for b in baro]
+        assert [m.time_boot_ms for m in back] == [b.t_us // 1000 for b in baro]
+        got = np.array([pressure_altitude_m(m.press_abs * 100.0) for m in back])
+        assert np.max(np.abs(got - alts)) < 0.01
+        assert [t for t, _ in tl] == sorted(t for t, _ in tl)
+
 
 def _input(imu: list[ImuSample], att: list[AttitudeSample], gnss: list[GnssGeodetic]) -> ReplayInput:
     t = np.arange(0, 3_000_001, 100_000, dtype=np.int64)
     ref = Reference("truth", t, np.column_stack([t / 1e6, np.zeros(len(t)), np.zeros(len(t))]), None)
     origin = Origin.from_deg(-35, 149, 600)
     return ReplayInput("unit", imu, att, gnss, origin, "ardupilot", ref, [(1_000_000, 2_000_000)])
+
+
+class TestFromLog:
+    """A real log's barometer reaches the replay, restricted like the IMU to the usable window."""
+
+    def test_log171_baro_in_window(self) -> None:
+        """from_log(log171.bin) carries its 10 Hz BARO from 1 s before the window to its end, uncut by the outage."""
+        from companion.logsource import flightlog_dir, read_log
+        from sitl.replay_source import from_log
+
+        path = flightlog_dir() / "ardupilot-copter-quad-ac33dev-2015-log171.bin"
+        if not path.exists():
+            pytest.skip(f"{path.name} is not in the shared flight-log folder")
+        # GIVEN log171 (usable window 85-215 s) WHEN it is prepared for replay with a 15 s outage
+        inp = from_log(path, [(130.0, 15.0)])
+        log = read_log(path)
+        # THEN the baro is the log's own, from 84 s to 215 s, with no hole at the outage
+        want = [b for b in log.baro if 84_000_000 <= b.t_us <= 215_000_000]
+        assert inp.baro == want and len(want) > 1250
+        assert inp.imu[0].t_us <= inp.baro[0].t_us < inp.imu[0].t_us + 200_000
+        assert np.max(np.diff([b.t_us for b in inp.baro])) < 200_000
+        # AND the whole log when the window is not applied
+        assert len(from_log(path, [(130.0, 15.0)], window_only=False).baro) == len(log.baro)
 
 
 class TestScoring:
