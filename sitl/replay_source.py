@@ -144,6 +144,7 @@ def from_scenario(name_or_path: str, *, seed: int = 1, autopilot: Autopilot = "a
         lever_arm_body_m=tuple(float(v) for v in flight.lever_arm_body_m),  # type: ignore[arg-type]
         imu_class="autopilot" if scenario.imu.cls == "autopilot" else "mti",
         gnss_latency_s=float(scenario.gnss.latency_s),
+        baro=list(flight.baro),
     )
 
 

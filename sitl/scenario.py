@@ -22,6 +22,7 @@ Layout (all times in seconds from the flight start, angles in degrees at this ed
     [imu.vibration]  rotor and engine harmonics, rpm jitter, isolator (see VibrationConfig)
     [ahrs]     rate_hz and error model (see AhrsConfig)
     [gnss]     class, rate_hz, error model and reported quality (see GnssConfig)
+    [baro]     enabled, rate_hz and the error model of the autopilot's barometer (see BaroConfig)
     [[outages]] start_s, duration_s, profile = "repeat" | "silence" | "zeros", degrade_s, dop_peak,
                recovery_s, jump_m, jump_tau_s, repeat_fix_type
 """
@@ -175,6 +176,19 @@ class GnssConfig:
 
 
 @dataclass(frozen=True, slots=True)
+class BaroConfig:
+    """The autopilot's barometer as ISA pressure altitude (m, up); the model is ``sitl.baro_model``."""
+
+    enabled: bool = True
+    rate_hz: float = 20.0  # SCALED_PRESSURE as ArduPilot streams it (SRn_RAW_SENS, 5-20 Hz)
+    noise_m: float = 0.3  # white noise, 1-sigma per sample (an MS5611 in a helicopter's downwash)
+    bias_rw_m_rts: float = 0.02  # random walk of the bias (weather, temperature), m/sqrt(s)
+    offset_sigma_m: float = 5.0  # 1-sigma of the constant offset to the true height, drawn per seed
+    # static-port error: the altitude reads high by this x horizontal speed^2 (m per (m/s)^2; 1 m at 10 m/s)
+    speed_coef_m_per_mps_sq: float = 0.01
+
+
+@dataclass(frozen=True, slots=True)
 class Outage:
     start_s: float
     duration_s: float
@@ -204,6 +218,7 @@ class Scenario:
     ahrs: AhrsConfig
     gnss: GnssConfig
     outages: tuple[Outage, ...]
+    baro: BaroConfig = field(default_factory=BaroConfig)
     source: str = ""
 
     @property
@@ -417,7 +432,7 @@ def parse_scenario(data: dict[str, Any], source: str = "<scenario>") -> Scenario
     """Validate a parsed TOML document and build the :class:`Scenario`."""
     top = _Reader(data, source)
     top.check_keys({"name", "description", "seed", "start_time_s", "origin", "vehicle", "segments",
-                    "imu", "ahrs", "gnss", "outages"})
+                    "imu", "ahrs", "gnss", "baro", "outages"})
     name = top.string("name", None)
     description = top.string("description", "")
     seed = top.integer("seed", 0, min_value=0)
@@ -456,6 +471,7 @@ def parse_scenario(data: dict[str, Any], source: str = "<scenario>") -> Scenario
     ahrs = AhrsConfig(**_read_record(AhrsConfig, ra, AhrsConfig(), positive=("roll_pitch_tau_s",
                       "heading_tau_s", "dynamic_tau_s", "level_tau_s")))
     gnss = _read_gnss(data.get("gnss", {}), f"{source}: [gnss]")
+    baro = _read_baro(data.get("baro", {}), f"{source}: [baro]")
 
     outs_raw = data.get("outages", [])
     if not isinstance(outs_raw, list):
@@ -464,7 +480,7 @@ def parse_scenario(data: dict[str, Any], source: str = "<scenario>") -> Scenario
 
     sc = Scenario(name=name, description=description, seed=seed, start_time_s=start_time_s, origin=origin,
                   vehicle=vehicle, segments=segments, imu=imu, ahrs=ahrs, gnss=gnss, outages=outages,
-                  source=source)
+                  baro=baro, source=source)
     _check_outages(sc)
     _check_rates(sc)
     _check_dynamics(sc)
@@ -528,6 +544,22 @@ def _read_gnss(raw: Any, where: str) -> GnssConfig:
     if vals["num_sats"] < 4:
         raise r.fail("num_sats", vals["num_sats"], "an integer >= 4")
     return dataclasses.replace(base, **vals)
+
+
+def _read_baro(raw: Any, where: str) -> BaroConfig:
+    r = _Reader(raw, where)
+    r.check_keys({f.name for f in dataclasses.fields(BaroConfig)})
+    base = BaroConfig()
+    return BaroConfig(
+        enabled=r.boolean("enabled", base.enabled),
+        rate_hz=r.number("rate_hz", base.rate_hz, positive=True, max_value=100.0),
+        noise_m=r.number("noise_m", base.noise_m, min_value=0.0),
+        bias_rw_m_rts=r.number("bias_rw_m_rts", base.bias_rw_m_rts, min_value=0.0),
+        offset_sigma_m=r.number("offset_sigma_m", base.offset_sigma_m, min_value=0.0),
+        # either sign: a static port may read high or low in forward flight
+        speed_coef_m_per_mps_sq=r.number("speed_coef_m_per_mps_sq", base.speed_coef_m_per_mps_sq,
+                                         min_value=-0.1, max_value=0.1),
+    )
 
 
 def _read_outage(raw: Any, where: str) -> Outage:

@@ -1,12 +1,13 @@
-"""Simulate one scenario: truth, IMU, AHRS and GNSS streams in the autopilot's time base.
+"""Simulate one scenario: truth, IMU, AHRS, GNSS and barometer streams in the autopilot's time base.
 
 ``simulate(load_scenario("cruise-jam15"), seed=3)`` returns a :class:`SimFlight`. The trajectory
 (truth) depends only on the scenario; ``seed`` draws the sensor errors (turn-on biases, noise,
-vibration phases, GNSS errors), so runs over seeds share one flight path.
+vibration phases, GNSS errors, barometer offset and noise), so runs over seeds share one flight path.
 
 Time base: sample ``k`` of the IMU is at ``t_us = round((start_time_s + k / rate_hz) * 1e6)``;
-the truth arrays share the IMU's time stamps; outage windows are ``[start_us, end_us)`` in the same
-base. IMU samples are **instantaneous** values at ``t_us`` (see ``sitl.trajectory``).
+the truth arrays share the IMU's time stamps; barometer sample ``k`` is at ``k / baro.rate_hz`` after the
+first IMU sample; outage windows are ``[start_us, end_us)`` in the same base. IMU samples are
+**instantaneous** values at ``t_us`` (see ``sitl.trajectory``).
 """
 
 from __future__ import annotations
@@ -19,7 +20,8 @@ import numpy as np
 import numpy.typing as npt
 
 from estimator.geodesy import Origin, geodetic_from_ned
-from estimator.types import AttitudeSample, GnssGeodetic, ImuSample
+from estimator.types import AttitudeSample, BaroSample, GnssGeodetic, ImuSample
+from sitl.baro_model import BaroTruth, simulate_baro
 from sitl.gnss_model import GnssTruth, simulate_gnss
 from sitl.imu_model import ImuErrors, simulate_ahrs, simulate_imu
 from sitl.scenario import Scenario
@@ -69,6 +71,9 @@ class SimFlight:
     ahrs_err_rad: FloatArray  # (N_ahrs, 3) roll/pitch/yaw error of the AHRS output
     gnss_truth: GnssTruth
     lever_arm_body_m: FloatArray = field(default_factory=lambda: np.zeros(3))
+    # the autopilot's barometer (ISA pressure altitude); it runs through the GNSS outages
+    baro: list[BaroSample] = field(default_factory=list)
+    baro_truth: BaroTruth | None = None
     # the GNSS reports' geodetic positions are the exact WGS84 tangent-plane inverse of the truth
     convention: str = "wgs84"
 
@@ -176,7 +181,9 @@ def simulate(scenario: Scenario, seed: int | None = None) -> SimFlight:
     seed = sc.seed if seed is None else int(seed)
     # the scenario name enters the seed so two scenarios with one seed draw independent errors
     root = np.random.default_rng(np.random.SeedSequence([seed, zlib.crc32(sc.name.encode())]))
-    r_imu, r_ahrs, r_gnss = root.spawn(3)
+    # the barometer draws from a 4th child: spawn(4) gives the same first three children as spawn(3) did, so
+    # the IMU, AHRS and GNSS streams are what they were before the barometer existed
+    r_imu, r_ahrs, r_gnss, r_baro = root.spawn(4)
     traj = build_trajectory(sc)
     origin = Origin.from_deg(sc.origin.lat_deg, sc.origin.lon_deg, sc.origin.alt_m)
     t0_us = round(sc.start_time_s * 1e6)
@@ -221,6 +228,13 @@ def simulate(scenario: Scenario, seed: int | None = None) -> SimFlight:
 
     gnss, gnss_truth = simulate_gnss(r_gnss, sc.gnss, sc.outages, sc.duration_s, sc.start_time_s, origin,
                                      antenna_truth)
+
+    def imu_truth(t: FloatArray) -> tuple[FloatArray, FloatArray]:
+        k = traj.at(t)
+        return k.pos_ned_m, k.vel_ned_mps
+
+    # the barometer sits with the IMU in the autopilot; jamming does not touch it (no outages passed)
+    baro, baro_truth = simulate_baro(r_baro, sc.baro, sc.duration_s, sc.start_time_s, origin, imu_truth)
     outages = [(t0_us + round(o.start_s * 1e6), t0_us + round(o.end_s * 1e6)) for o in sc.outages]
     return SimFlight(
         scenario=sc,
@@ -236,6 +250,8 @@ def simulate(scenario: Scenario, seed: int | None = None) -> SimFlight:
         ahrs_err_rad=ahrs_err,
         gnss_truth=gnss_truth,
         lever_arm_body_m=lever,
+        baro=baro,
+        baro_truth=baro_truth,
     )
 
 

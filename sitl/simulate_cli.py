@@ -9,6 +9,8 @@ autopilot time base):
 - ``ahrs.csv``: t_us, q_w/x/y/z (q_ned_from_body);
 - ``gnss.csv``: t_us, lat_deg, lon_deg, alt_m, vel_n/e/d_mps, fix_type, hdop, vdop, h_acc_m, v_acc_m,
   vel_acc_mps, num_sats, age_s (what the receiver reported; silent epochs are absent);
+- ``baro.csv``: t_us, alt_m (ISA pressure altitude, up), press_hpa (the float32 hPa of SCALED_PRESSURE): the
+  autopilot's barometer, which runs through the outages (no rows when the scenario's ``[baro]`` is disabled);
 - ``outages.csv``: start_us, end_us (GNSS denied in [start, end)), on the same sensor clock: a scenario's
   ``start_s`` is flight time, so ``start_s = 60`` with the default ``start_time_s = 10`` is 70 000 000 here,
   and 70.0 s in ``sitl replay``'s score;
@@ -66,6 +68,8 @@ def flight_arrays(flight: object) -> dict[str, object]:
         "gnss_acc_h_v_vel_m": np.array([[r.h_acc_m, r.v_acc_m, r.vel_acc_mps] for r in g]).reshape(-1, 3),
         "gnss_num_sats": np.array([r.num_sats for r in g], dtype=np.int64),
         "gnss_age_s": np.array([r.age_s for r in g]),
+        "baro_t_us": np.array([b.t_us for b in flight.baro], dtype=np.int64),
+        "baro_alt_m": np.array([b.alt_m for b in flight.baro], dtype=np.float64),
         "outages_us": np.array(flight.outages, dtype=np.int64).reshape(-1, 2),
         "origin_lat_lon_rad_alt_m": np.array([flight.origin.lat_rad, flight.origin.lon_rad, flight.origin.alt_m]),
         "lever_arm_body_m": flight.lever_arm_body_m,
@@ -76,7 +80,8 @@ def _write_csv(path: Path, header: list[str], columns: list[object]) -> None:
     import numpy as np
 
     cols = [np.asarray(c) for c in columns]
-    cols = [c.reshape(c.shape[0], -1) for c in cols]
+    # (N, k) without -1, which numpy refuses for N = 0 (a disabled barometer, a flight without outages)
+    cols = [c.reshape(c.shape[0], int(np.prod(c.shape[1:]))) for c in cols]
     n = cols[0].shape[0] if cols else 0
     with path.open("w", encoding="utf-8") as fh:
         fh.write(",".join(header) + "\n")
@@ -97,6 +102,7 @@ def write_flight(flight: object, out: Path) -> dict[str, int]:
     """Write the CSV/NPZ/JSON files of a flight into ``out``; returns row counts."""
     import numpy as np
 
+    from estimator.baro import pressure_pa
     from sitl.sim import SimFlight
 
     assert isinstance(flight, SimFlight)
@@ -120,9 +126,11 @@ def write_flight(flight: object, out: Path) -> dict[str, int]:
                 "vdop", "h_acc_m", "v_acc_m", "vel_acc_mps", "num_sats", "age_s"],
                [a["gnss_t_us"], a["gnss_lat_lon_deg"], a["gnss_alt_m"], a["gnss_vel_ned_mps"], a["gnss_fix_type"],
                 a["gnss_hdop_vdop"], a["gnss_acc_h_v_vel_m"], a["gnss_num_sats"], a["gnss_age_s"]])
+    press_hpa = np.array([np.float32(pressure_pa(b.alt_m) / 100.0) for b in flight.baro], dtype=np.float64)
+    _write_csv(out / "baro.csv", ["t_us", "alt_m", "press_hpa"], [a["baro_t_us"], a["baro_alt_m"], press_hpa])
     _write_csv(out / "outages.csv", ["start_us", "end_us"], [a["outages_us"]])
     counts = {"truth": len(flight.truth.t_us), "imu": len(flight.imu), "ahrs": len(flight.ahrs),
-              "gnss": len(flight.gnss), "outages": len(flight.outages)}
+              "gnss": len(flight.gnss), "baro": len(flight.baro), "outages": len(flight.outages)}
     sc = flight.scenario
     meta = {
         "scenario": sc.name,
@@ -133,6 +141,7 @@ def write_flight(flight: object, out: Path) -> dict[str, int]:
         "origin": {"lat_deg": sc.origin.lat_deg, "lon_deg": sc.origin.lon_deg, "alt_m": sc.origin.alt_m},
         "imu_rate_hz": sc.imu.rate_hz,
         "gnss_rate_hz": sc.gnss.rate_hz,
+        "baro_rate_hz": sc.baro.rate_hz if sc.baro.enabled else 0.0,
         "imu_convention": "instantaneous specific force and rate at t_us, body FRD",
         "time_axis": f"every t_us, start_us and end_us is on the sensor clock (the autopilot's boot time, "
                      f"{clock_note(sc.start_time_s)})",

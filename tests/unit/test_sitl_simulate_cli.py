@@ -23,7 +23,7 @@ class TestSimulateCommand:
         assert rc == 0
         assert "ardupilot-cruise-jam30 seed 4" in capsys.readouterr().out
         meta = json.loads((out / "meta.json").read_text(encoding="utf-8"))
-        assert meta["counts"] == {"truth": 6001, "imu": 6001, "ahrs": 6001, "gnss": 601, "outages": 1}
+        assert meta["counts"] == {"truth": 6001, "imu": 6001, "ahrs": 6001, "gnss": 601, "baro": 2401, "outages": 1}
         with (out / "imu.csv").open(encoding="utf-8") as fh:
             rows = list(csv.reader(fh))
         assert rows[0] == ["t_us", "acc_x_mps2", "acc_y_mps2", "acc_z_mps2", "gyro_x_radps", "gyro_y_radps",
@@ -35,6 +35,26 @@ class TestSimulateCommand:
         assert npz["imu_acc_body_mps2"].shape == (6001, 3)
         assert float(npz["imu_acc_body_mps2"][0, 0]) == pytest.approx(float(rows[1][1]))
         assert np.all(npz["gnss_fix_type"][(npz["gnss_t_us"] >= 70_000_000) & (npz["gnss_t_us"] < 100_000_000)] == 1)
+
+    def test_writes_the_barometer(self, tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+        """baro.csv and flight.npz hold the barometer at 20 Hz, through the outage, as SCALED_PRESSURE carries it."""
+        from estimator.baro import pressure_altitude_m
+
+        # GIVEN the ArduPilot-rate scenario, simulated with seed 4
+        out = tmp_path / "flight"
+        assert main(["simulate", "ardupilot-cruise-jam30", "--seed", "4", "--out", str(out)]) == 0
+        # WHEN the barometer files are read back
+        with (out / "baro.csv").open(encoding="utf-8") as fh:
+            rows = list(csv.reader(fh))
+        npz = np.load(out / "flight.npz")
+        # THEN one row per 50 ms sample, the outage [70, 100) s included, and pressure and altitude agree
+        assert rows[0] == ["t_us", "alt_m", "press_hpa"] and len(rows) == 2402
+        t_us = npz["baro_t_us"]
+        assert set(np.diff(t_us).tolist()) == {50_000}
+        assert int(((t_us >= 70_000_000) & (t_us < 100_000_000)).sum()) == 600
+        assert float(rows[1][1]) == float(npz["baro_alt_m"][0])
+        assert pressure_altitude_m(float(rows[1][2]) * 100.0) == float(rows[1][1])
+        assert json.loads((out / "meta.json").read_text(encoding="utf-8"))["baro_rate_hz"] == 20.0
 
     def test_one_time_axis_for_outages(self, tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
         """The scenario's outage (start_s 60 of flight time, start_time_s 10) is 70 s wherever it is printed:
