@@ -93,6 +93,7 @@ class SafetyNet:
         self.last_verdict: Verdict | None = None
         self.episodes = 0
         self.stops = 0
+        self.gnss_back = False  # a GNSS fix has been fused since the last onset of this episode (fix_fused)
 
     @property
     def active(self) -> bool:
@@ -104,11 +105,23 @@ class SafetyNet:
         if self.bound is not None or not self.cfg.enabled:
             return
         self.episodes += 1
+        self.gnss_back = False
         self.bound = GrowthBound(st.t_us, horizontal_sigma(st.pos_cov_ned_m2), horizontal_sigma(st.vel_cov_ned_m2ps2),
                                  self.cfg.acc_residual_mps2)
         self.vouching = True
         self.reason = ""
         self.last_verdict = None
+        self._start_monitor(st, fcfg)
+
+    def outage_again(self, st: NavState, fcfg: FilterConfig) -> None:
+        """GNSS was lost again within the episode (RECOVERING -> OUTAGE): the bound goes on from the first
+        onset; if fixes had been fused since, the dead-reckoning comparison starts again from ``st``."""
+        if self.bound is None or not self.gnss_back:
+            return
+        self.gnss_back = False
+        self._start_monitor(st, fcfg)
+
+    def _start_monitor(self, st: NavState, fcfg: FilterConfig) -> None:
         if not self.cfg.monitor:
             self.monitor = None
             return
@@ -128,9 +141,20 @@ class SafetyNet:
                           max_dt_s=fcfg.max_dt_s)
         self.monitor = IntegrityMonitor(dr, dataclasses.replace(self.cfg.limits, gravity_mps2=g))
 
+    def fix_fused(self) -> None:
+        """A fix of the returned GNSS was fused in this episode. The dead-reckoning comparison ends: GNSS
+        moves the estimate now, which the monitor would read as a fault. The episode itself goes on until
+        GNSS is trusted again (``end``): a filter whose velocity drifted takes one fix into its position, its
+        covariance collapses, and its own gate then refuses every fix after it as ever further off; while the
+        episode lasts such a fix is judged against the bound (``fix_believable``) and the estimate is reset
+        onto it (seen on log171 after a 15 s outage, docs/operations.md)."""
+        self.monitor = None
+        self.gnss_back = True
+
     def end(self) -> bool:
         """The estimate is anchored to GNSS again. True if the service had stopped vouching (resumes now)."""
         was_stopped = self.bound is not None and not self.vouching
+        self.gnss_back = False
         self.bound = None
         self.monitor = None
         self.vouching = True
@@ -151,8 +175,10 @@ class SafetyNet:
         if b is None:
             return Assessment(True, "", p_f, v_f)
         ps, vs = b.pos_sigma_m(st.t_us, p_f), b.vel_sigma_mps(st.t_us, v_f)
-        if not self.vouching:
-            return Assessment(False, "", ps, vs)
+        if not self.vouching or self.gnss_back:
+            # GNSS is being fused again: the checks of a dead reckoning no longer apply (the bound's sigma
+            # is still sent until the episode ends)
+            return Assessment(self.vouching, "", ps, vs)
         why = ""
         t_s = b.elapsed_s(st.t_us)
         if self.cfg.stop_at_outage_start:

@@ -882,6 +882,18 @@ class Core:
             # with SIM_GPS1_VERR), and late in an outage the filter's grown P lets such a fix through the gate
             self.counters["gnss_not_self_consistent"] += 1
             return
+        if self.safety.active and not self.safety.vouching and self.health is Health.RECOVERING:
+            # the estimate was given up (the safety net stopped vouching): nothing is fused into it, since
+            # a fix taken into a state whose velocity drifted collapses its covariance and its gate then
+            # refuses every later fix (log171, docs/operations.md). Once the receiver has agreed with itself
+            # for recover_s, the estimator restarts on GNSS (position and velocity from the fix; biases kept,
+            # with their initial covariance)
+            if held_s >= float(self.cfg["outage.recover_s"]):
+                self._reset_filter(fix, "GNSS back after the estimate was given up")
+                self._safety_end("estimator restarted on GNSS")
+            else:
+                self.counters["gnss_held_for_restart"] += 1
+            return
         ffix = self._fix_for_filter(fix, f)
         grace = self._grace_until_us is not None and fix.t_us < self._grace_until_us
         try:
@@ -931,7 +943,7 @@ class Core:
                 # rather than after recover_s + guard_s on a solution it contradicts
                 self._ekf_source(int(self.cfg["ekf_source.normal_set"]), "GNSS back, consistent with the bound")
         elif passed and self.safety.active and self.health is not Health.OUTAGE:
-            self._safety_end("GNSS fix fused")
+            self.safety.fix_fused()  # the episode ends when GNSS is trusted again (_transition)
 
     def _position_refused(self, reports: list[FusionReport]) -> bool:
         """Did the gate refuse the fix's position (not only its velocity)? Only a position the estimate
@@ -1194,6 +1206,8 @@ class Core:
             new_episode = not self.safety.active  # a jammer flips OUTAGE <-> RECOVERING several times a second
             if f is not None:
                 f.force_outage(True)
+                if self.safety.active and f.initialized:
+                    self.safety.outage_again(f.state(), f.config)
                 self._safety_start(f)
             self._switch_back_due_us = None
             self.text("warning", f"Nav: GNSS outage: {tr.reason}")
@@ -1216,6 +1230,7 @@ class Core:
                 self.text("info", "Nav: GNSS ok (first good fix)")
             else:
                 self.text("notice", f"Nav: GNSS trusted again ({tr.reason})")
+                self._safety_end("GNSS trusted again")
                 self._switch_back_due_us = tr.t_us + int(self.cfg["ekf_source.guard_s"] * 1e6)
 
     # -------------------------------------------------------------------- safety net

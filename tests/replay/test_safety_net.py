@@ -104,6 +104,46 @@ class TestNominalOutage:
         said = "".join(bench.peer.texts())  # STATUSTEXT comes in 50-character chunks
         assert "m off, within" in said and "the dead reckoning allows: position reset to it" in said
 
+    def test_a_fix_fused_at_the_return_does_not_end_the_episode(self) -> None:
+        """The failure seen on log171: GNSS returns, one fix is fused into a filter whose velocity drifted,
+        its covariance collapses and its gate refuses every later fix as ever further off. Here the filter is
+        made so just after the first fused fix (3 m/s north, P shrunk 10^4 x): the episode goes on until GNSS
+        is trusted again, so the refused fixes are held against the growth bound and the estimate is reset
+        onto GNSS within seconds, instead of being refused as "off an estimate anchored to GNSS" for 30 s."""
+        bench = Bench(peer=Peer(flight=Flight(outage_us=(OUT0, OUT1))))
+        bench.run(44.9)
+        for _ in range(100):
+            if bench.core.safety.gnss_back:
+                break
+            bench.run(0.1)
+        assert bench.core.safety.gnss_back and bench.core.safety.active
+        f = bench.core.filter
+        assert f is not None
+        t_bad = bench.t
+        f._x[3] += 3.0
+        f.set_covariance(f.P * 1e-4)
+        bench.run(8.0)
+        said = "".join(bench.peer.texts())
+        assert "anchored to GNSS" not in said
+        late = [m for m in bench.vpe() if m.usec >= t_bad + 6 * S]
+        assert late and max(horizontal_errors_m(bench, late)) < 2.0
+        assert late[-1].reset_counter > bench.vpe()[0].reset_counter
+        ends = [kw["reason"] for _, ev, kw in bench.log.events if ev == "safety_episode_end"]
+        assert ends and ends[0] != "GNSS trusted again" or not bench.core.safety.active
+
+    def test_a_given_up_estimate_is_restarted_on_gnss_not_fused_into(self) -> None:
+        """After the safety net stopped vouching, no returned fix is fused into the estimate it gave up: once
+        the receiver has agreed with itself for outage.recover_s the estimator restarts on GNSS."""
+        bench = Bench(sets=["faults.estimator_acc_bias_mps2=0.2"], peer=Peer(flight=Flight(outage_us=(OUT0, OUT1))))
+        bench.run(60.0)
+        assert bench.core.counters["gnss_held_for_restart"] > 0
+        resets = [kw["reason"] for _, ev, kw in bench.log.events if ev == "filter_reset"]
+        assert resets == ["GNSS back after the estimate was given up"]
+        ends = [kw["reason"] for _, ev, kw in bench.log.events if ev == "safety_episode_end"]
+        assert ends == ["estimator restarted on GNSS"]
+        late = [m for m in bench.vpe() if m.usec >= OUT1 + 10 * S]
+        assert late and max(horizontal_errors_m(bench, late)) < 1.0
+
 
 class TestJammer:
     def test_a_jammers_good_looking_fixes_never_reach_the_estimate(self) -> None:
