@@ -242,7 +242,12 @@ SCHEMA: tuple[Key, ...] = (
         "rotor downwash, gusts); 0 = preset (0.5 m)", 0, 20, param="NAV_BARO_NSE"),
     Key("filter", "baro_bias_rw", float, 0.0, "m/sqrt(s)",
         "random walk of the barometer bias (weather, temperature, the static-pressure error of the "
-        "airframe); 0 = preset (0.05 m/sqrt(s))", 0, 5, param="NAV_BARO_BRW"),
+        "airframe, rotor downwash); 0 = preset (0.2 m/sqrt(s))", 0, 5, param="NAV_BARO_BRW"),
+    Key("filter", "baro_update", str, "vertical", "",
+        "what a barometer reading corrects: vertical (height, vertical velocity, the z accelerometer biases and "
+        "the barometer bias; the other states keep their estimates, a Schmidt update: docs/estimator.md "
+        "\"Barometer\"), height (the height, the vertical velocity and the barometer bias only) or full (every "
+        "state through its correlations)", choices=("vertical", "height", "full")),
     Key("filter", "min_pos_sigma_m", float, 0.2, "m",
         "floor on the receiver's reported position accuracy (h_acc/v_acc) used as GNSS noise; an RTK "
         "1 cm is real, but the inertial model is not consistent to 1 cm, and the gate would fail on it",

@@ -181,6 +181,7 @@ def filter_config_from(cfg: Config, base: FilterConfig | None = None) -> FilterC
         changes["init_acc_bias_sigma_mps2"] = each
         if additive_aw:
             changes["init_awnb_sigma"] = each
+    changes["baro_update"] = cfg["filter.baro_update"]
     drift = cfg["filter.gyro_drift"]
     if drift != "preset":
         changes["gyro_drift"] = drift == "on"

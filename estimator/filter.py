@@ -145,7 +145,10 @@ class FilterConfig:
     # is the last one; the service switches it on at the first barometer reading (``baro``).
     baro: bool = False
     baro_sigma_m: float = 0.5
-    baro_bias_rw: float = 0.05  # m/sqrt(s)
+    baro_bias_rw: float = 0.2  # m/sqrt(s) (docs/estimator.md "Barometer": measured choice)
+    # which states a barometer reading updates: "vertical" (the height, the vertical velocity, the z
+    # accelerometer biases and the barometer bias; a Schmidt/consider update for the rest) or "full"
+    baro_update: str = "vertical"
 
     @classmethod
     def paper(cls) -> FilterConfig:
@@ -418,6 +421,8 @@ class NavFilter:
                 raise ValueError(f"FilterConfig.{name} must be finite and >= 0, got {v!r}")
         if not np.isfinite(np.asarray(cfg.lever_arm_body_m, dtype=float)).all():
             raise ValueError("FilterConfig.lever_arm_body_m must be finite")
+        if cfg.baro_update not in ("vertical", "height", "full"):
+            raise ValueError(f"FilterConfig.baro_update must be 'vertical' or 'full', got {cfg.baro_update!r}")
 
     def _offset_var(self, cfg: FilterConfig) -> FloatArray:
         """Stationary variances of the AHRS offset states (roll, pitch, yaw axes of the body)."""
@@ -1146,8 +1151,29 @@ class NavFilter:
             raise
         if gate_nis is not None and not res.nis <= gate_nis:
             return FusionReport("baro", t, res.innovation, res.S, res.nis, False, "gate", self.mode)
-        self._commit(res.x.copy(), res.P)
+        if self.config.baro_update == "vertical":
+            x_new, P_new = self._schmidt(res, [2, 5, 12, 15, ib])
+        elif self.config.baro_update == "height":
+            x_new, P_new = self._schmidt(res, [2, 5, ib])
+        else:
+            x_new, P_new = res.x.copy(), res.P
+        self._commit(x_new, P_new)
         return FusionReport("baro", t, res.innovation, res.S, res.nis, True, "", self.mode)
+
+    def _schmidt(self, res: UpdateResult, rows: list[int]) -> tuple[FloatArray, FloatArray]:
+        """The update ``res`` applied to the states ``rows`` only (Schmidt's consider update; not in the
+        paper): the others keep their estimate and their own covariance, and their cross-covariance with the
+        updated ones follows exactly. With K the full gain, M the selection of ``rows`` and C = K S K^T:
+        x+ = x + M K nu, P+ = P - M C - C M + M C M (Joseph form for the gain M K, which is not optimal, so
+        P+ is the true covariance of that suboptimal update, never smaller than the optimal one)."""
+        m = np.zeros(self._n)
+        m[rows] = 1.0
+        K = res.K
+        x_new: FloatArray = self._x + (m[:, None] * K) @ res.innovation
+        C = K @ res.S @ K.T
+        mc = m[:, None] * C
+        P_new: FloatArray = self._P - mc - mc.T + mc * m[None, :]
+        return x_new, 0.5 * (P_new + P_new.T)
 
     @property
     def baro_bias_m(self) -> float:

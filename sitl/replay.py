@@ -584,7 +584,8 @@ def write_outputs(res: ReplayResult, out_dir: Path, *, plot: bool = True) -> dic
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("source", help="scenario name (sitl/scenarios), scenario TOML, or a real log (.bin/.tlog/.ulg)")
+    parser.add_argument("source",
+                        help="scenario name (sitl/scenarios), scenario TOML, or a real log (.bin/.tlog/.ulg/.zip)")
     g = parser.add_mutually_exclusive_group()
     g.add_argument("--service", metavar="URL", help="a running service's autopilot link, udp:HOST:PORT")
     g.add_argument("--spawn", action="store_true", help="start `companion run` on a free loopback port (default)")

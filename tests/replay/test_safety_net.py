@@ -129,7 +129,7 @@ class TestNominalOutage:
         assert late and max(horizontal_errors_m(bench, late)) < 2.0
         assert late[-1].reset_counter > bench.vpe()[0].reset_counter
         ends = [kw["reason"] for _, ev, kw in bench.log.events if ev == "safety_episode_end"]
-        assert ends and ends[0] != "GNSS trusted again" or not bench.core.safety.active
+        assert ends == ["position reset onto GNSS"]  # the episode lasted until the reset, not one fused fix
 
     def test_a_given_up_estimate_is_restarted_on_gnss_not_fused_into(self) -> None:
         """After the safety net stopped vouching, no returned fix is fused into the estimate it gave up: once

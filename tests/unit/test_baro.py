@@ -88,6 +88,44 @@ class TestBiasState:
         assert not rep.fused and rep.reason == "gate" and rep.nis > 9.0
         assert f.state().pos_ned_m[2] == pytest.approx(0.0)
 
+    @pytest.mark.parametrize("mode", ["vertical", "full"])
+    def test_the_vertical_update_moves_only_the_vertical_channel(self, mode: str) -> None:
+        f = _filter(True, baro_update=mode, gyro_drift=True)
+        rng = np.random.default_rng(5)
+        for k in range(1, 301):  # a banked turn on GNSS builds the cross-correlations a full update would use
+            f.predict(ImuSample(k * 10_000, np.array([0.5, 1.0, -G]), np.array([0.02, -0.01, 0.1])))
+            if k % 20 == 0:
+                f.update_gnss(GnssFix(k * 10_000, rng.normal(0.0, 1.0, 3), rng.normal(0.0, 0.2, 3)))
+            if k == 100:
+                f.update_baro(BaroSample(k * 10_000, 100.0))
+        x0, P0 = f._x.copy(), f._P.copy()
+        rep = f.update_baro(BaroSample(3_000_000, 103.0))
+        assert rep.fused
+        ib = f._n - 1
+        moved = np.flatnonzero(np.abs(f._x - x0) > 1e-12)
+        vertical = {2, 5, 12, 15, ib}
+        if mode == "vertical":
+            assert set(moved.tolist()) <= vertical and {2, ib} <= set(moved.tolist())
+            others = [i for i in range(f._n) if i not in vertical]
+            np.testing.assert_allclose(f._P[np.ix_(others, others)], P0[np.ix_(others, others)], atol=1e-15)
+        else:
+            assert not set(moved.tolist()) <= vertical  # the full update reaches the horizontal and attitude
+        assert np.linalg.eigvalsh(f._P).min() > -1e-12
+
+    def test_the_vertical_update_is_never_more_confident_than_the_full_one(self) -> None:
+        out = {}
+        for mode in ("vertical", "full"):
+            f = _filter(True, baro_update=mode)
+            for k in range(1, 201):
+                f.predict(ImuSample(k * 10_000, np.array([0.3, 0.0, -G]), np.array([0.0, 0.0, 0.05])))
+            f.update_baro(BaroSample(2_000_000, 10.0))
+            for k in range(201, 401):
+                f.predict(ImuSample(k * 10_000, np.array([0.3, 0.0, -G]), np.array([0.0, 0.0, 0.05])))
+            f.update_baro(BaroSample(4_000_000, 10.5))
+            out[mode] = f._P.copy()
+        # Schmidt's update with the suboptimal gain M K: its covariance minus the optimal one is PSD
+        assert np.linalg.eigvalsh(out["vertical"] - out["full"]).min() > -1e-9
+
     def test_switching_the_state_on_and_off_mid_flight_keeps_the_others(self) -> None:
         f = _filter(False, gyro_drift=True)
         for k in range(1, 101):
