@@ -247,7 +247,8 @@ def _nees_row(s: Score) -> str:
 
 
 def _nis_row(s: Score) -> str:
-    name = "| NIS median GNSS velocity / position / attitude (filter's normal set; consistent ~1.4 / 2.4 / 2.4) |"
+    name = ("| NIS median GNSS velocity / position / attitude / barometer (filter's normal set; consistent "
+            "~1.4 / 2.4 / 2.4 / 0.45) |")
     nis = s.extra.get("nis_median")
     if not isinstance(nis, dict):
         return f"{name} offline only (the service's NIS_VEL / NIS_POS diagnostics carry it live) |"
@@ -256,7 +257,7 @@ def _nis_row(s: Score) -> str:
         v = nis.get(ch, math.nan)
         return "-" if not (isinstance(v, float) and math.isfinite(v)) else f"{v:.2f}"
 
-    return f"{name} {f('gnss_vel')} / {f('gnss_pos')} / {f('attitude')} |"
+    return f"{name} {f('gnss_vel')} / {f('gnss_pos')} / {f('attitude')} / {f('baro')} |"
 
 
 def _latency_row(s: Score) -> str:
