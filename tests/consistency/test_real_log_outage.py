@@ -13,6 +13,12 @@ autopilot's attitude (it is shaped by our estimate once the autopilot flies on i
 drift and take GPS_RAW_INT as 0.12 s late: on this open-loop log that costs 4.1 -> 9.3 m RMS (documented in
 docs/accuracy.md with the reason); the configuration of before is kept as a second case so that it cannot
 silently rot, and the default's bound catches a blow-up of the new one.
+
+Since the barometer (issue 14 point 5; the log's BARO is replayed as SCALED_PRESSURE) the configuration of
+before is that one with ``inputs.baro=off``; with the barometer it is a third case. On this one onset it
+measured 8.3 / 14.4 m against 4.1 / 8.2 m without; on four other onsets of the same log it was better on two
+(170 s: 0.49 vs 0.87 m, 190 s: 6.8 vs 7.8 m) and not comparable on two (the safety net stopped at different
+points): one onset's tilt/bias split, not a trend (docs/accuracy.md "Eighth session").
 """
 
 from __future__ import annotations
@@ -35,8 +41,9 @@ OPEN_LOOP = ["filter.autopilot_attitude=always", "filter.imu_class=mti", "inputs
 @pytest.mark.slow
 @pytest.mark.skipif(not LOG.exists(), reason="shared flight-log data not present")
 @pytest.mark.parametrize("sets, rms_max_m, max_max_m", [
-    ([], 13.0, 32.0),  # measured 9.3 / 22.7 m
-    (OPEN_LOOP, 6.0, 12.0),  # measured 4.1 / 8.2 m (benchmark [12]: 8.2 / 17.2 m)
+    ([], 13.0, 32.0),  # measured 8.4 / 20.8 m with the barometer (9.3 / 22.7 m without)
+    ([*OPEN_LOOP, "inputs.baro=off"], 6.0, 12.0),  # measured 4.1 / 8.2 m (benchmark [12]: 8.2 / 17.2 m)
+    (OPEN_LOOP, 12.0, 20.0),  # measured 8.3 / 14.4 m
 ])
 def test_log171_15s_outage_with_recommended_outage_settings(sets: list[str], rms_max_m: float,
                                                            max_max_m: float) -> None:
