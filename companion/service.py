@@ -676,14 +676,20 @@ class Core:
             if use == "initialise" or (use == "independent" and self.attitude_shaped_by_us()):
                 self.counters["attitude_init_only" if use == "initialise" else "attitude_not_independent"] += 1
                 return
+        self._fuse(lambda: f.update_attitude(att, gate_nis=self.gate(3)), "attitude")
+
+    def _fuse(self, update: Callable[[], FusionReport], channel: str) -> FusionReport | None:
+        """Run one of the filter's single-channel updates: a FilterFault restarts the filter (None), the NIS is
+        logged, a gate refusal is counted as ``<channel>_gated``."""
         try:
-            rep = f.update_attitude(att, gate_nis=self.gate(3))
+            rep = update()
         except FilterFault as exc:
             self._filter_fault(exc)
-            return
+            return None
         self._log_nis(rep)
         if not rep.fused and rep.reason == "gate":
-            self.counters["attitude_gated"] += 1
+            self.counters[f"{channel}_gated"] += 1
+        return rep
 
     # -------------------------------------------------------------------- barometer
     def _on_baro(self, b: BaroSample) -> None:
@@ -707,16 +713,9 @@ class Core:
             return
         if not f.config.baro:
             f.config = f.config.replace(baro=True)  # the state is added; the next reading starts it
-        try:
-            rep = f.update_baro(b, gate_nis=self.gate(1))
-        except FilterFault as exc:
-            self._filter_fault(exc)
-            return
-        self._log_nis(rep)
-        if rep.fused:
+        rep = self._fuse(lambda: f.update_baro(b, gate_nis=self.gate(1)), "baro")
+        if rep is not None and rep.fused:
             self.counters["baro_fused"] += 1
-        elif rep.reason == "gate":
-            self.counters["baro_gated"] += 1
 
     # -------------------------------------------------------------------- GNSS
     def _on_mav_gps(self, msg: Any, host_us: int) -> None:

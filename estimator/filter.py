@@ -307,6 +307,16 @@ class _DvHistory:
                 np.concatenate([self._c[start:], self._c[:self._next]]))
 
 
+# the barometer (update_baro): the down components of position and velocity (the height and the vertical
+# velocity), the z components of a_b and a_w (what FilterConfig.baro_update "vertical" corrects besides the
+# bias; "height" only the first two; "full" every state)
+_PD, _VD, _AB_Z, _AW_Z = M.POS.start + 2, M.VEL.start + 2, M.ACC_B.start + 2, M.ACC_W.start + 2
+_BARO_ROWS: dict[str, tuple[int, ...] | None] = {
+    "vertical": (_PD, _VD, _AB_Z, _AW_Z), "height": (_PD, _VD), "full": None}
+# the variance of a barometer bias state not yet started (m^2): uncorrelated, so it keeps P positive definite
+# and touches nothing; the next reading sets it (update_baro)
+_BARO_PLACEHOLDER_VAR_M2 = 1.0
+
 class NavFilter:
     """The navigation UKF. One instance per vehicle; not thread-safe; no clock, no I/O."""
 
@@ -421,8 +431,8 @@ class NavFilter:
                 raise ValueError(f"FilterConfig.{name} must be finite and >= 0, got {v!r}")
         if not np.isfinite(np.asarray(cfg.lever_arm_body_m, dtype=float)).all():
             raise ValueError("FilterConfig.lever_arm_body_m must be finite")
-        if cfg.baro_update not in ("vertical", "height", "full"):
-            raise ValueError(f"FilterConfig.baro_update must be 'vertical' or 'full', got {cfg.baro_update!r}")
+        if cfg.baro_update not in _BARO_ROWS:
+            raise ValueError(f"FilterConfig.baro_update must be one of {tuple(_BARO_ROWS)}, got {cfg.baro_update!r}")
 
     def _offset_var(self, cfg: FilterConfig) -> FloatArray:
         """Stationary variances of the AHRS offset states (roll, pitch, yaw axes of the body)."""
@@ -454,7 +464,7 @@ class NavFilter:
             d = nb["drift"]
             P[d, d] = cfg.init_gyro_drift_sigma_radps2**2
         if "baro" in nb and "baro" not in ob:
-            P[n - 1, n - 1] = 1.0  # a placeholder (uncorrelated, m^2): the next reading starts it (update_baro)
+            P[n - 1, n - 1] = _BARO_PLACEHOLDER_VAR_M2
         if "baro" not in ob or "baro" not in nb:
             self._baro_ready = False
         self._x, self._P = x, P  # the noise tables follow at the next predict (the setter clears _q_dt)
@@ -562,7 +572,7 @@ class NavFilter:
             if keep_biases and self._baro_ready:
                 d[self._ib] = cfg.baro_sigma_m**2 + cfg.init_pos_sigma_m**2
             else:
-                d[self._ib] = 1.0  # a placeholder (uncorrelated, m^2): the next reading starts it
+                d[self._ib] = _BARO_PLACEHOLDER_VAR_M2
                 self._baro_ready = False
         d[M.POS] = cfg.init_pos_sigma_m**2
         d[M.VEL] = cfg.init_vel_sigma_mps**2
@@ -1131,9 +1141,9 @@ class NavFilter:
         r = self.config.baro_sigma_m**2
         if not self._baro_ready:
             x, P = self._x.copy(), self._P.copy()
-            x[ib] = z + x[2]  # b = y + p_d, linear: its covariance is exact
-            row = P[2].copy()
-            row[ib] = P[2, 2] + r
+            x[ib] = z + x[_PD]  # b = y + p_d, linear: its covariance is exact
+            row = P[_PD].copy()
+            row[ib] = P[_PD, _PD] + r
             P[ib, :] = row
             P[:, ib] = row
             self._x, self._P = x, P
@@ -1141,7 +1151,7 @@ class NavFilter:
             return self._empty_report("baro", t, "bias start")
 
         def hx(X: FloatArray) -> FloatArray:
-            out: FloatArray = (X[:, ib] - X[:, 2])[:, None]
+            out: FloatArray = (X[:, ib] - X[:, _PD])[:, None]
             return out
 
         try:
@@ -1151,12 +1161,8 @@ class NavFilter:
             raise
         if gate_nis is not None and not res.nis <= gate_nis:
             return FusionReport("baro", t, res.innovation, res.S, res.nis, False, "gate", self.mode)
-        if self.config.baro_update == "vertical":
-            x_new, P_new = self._schmidt(res, [2, 5, 12, 15, ib])
-        elif self.config.baro_update == "height":
-            x_new, P_new = self._schmidt(res, [2, 5, ib])
-        else:
-            x_new, P_new = res.x.copy(), res.P
+        rows = _BARO_ROWS[self.config.baro_update]
+        x_new, P_new = (res.x.copy(), res.P) if rows is None else self._schmidt(res, [*rows, ib])
         self._commit(x_new, P_new)
         return FusionReport("baro", t, res.innovation, res.S, res.nis, True, "", self.mode)
 
