@@ -275,6 +275,18 @@ def _baro_arrays(t_us: FloatArray, alt_m: FloatArray, rejected: dict[str, int]) 
     return t_int, np.ascontiguousarray(a)
 
 
+def _first_of_runs(*columns: FloatArray) -> np.ndarray[Any, np.dtype[np.bool_]]:
+    """True at the first row of each run of rows where every column repeats the row before (a sample held
+    over several rows of a faster record is kept once)."""
+    n = len(columns[0])
+    if n == 0:
+        return np.ones(0, dtype=bool)
+    changed = np.zeros(n - 1, dtype=bool)
+    for c in columns:
+        changed |= c[1:] != c[:-1]
+    return np.concatenate(([True], changed))
+
+
 def _usable_time(t_us: FloatArray) -> np.ndarray[Any, np.dtype[np.bool_]]:
     """Finite times that fit int64 microseconds (a damaged field can hold 1e300)."""
     t = np.asarray(t_us, dtype=np.float64)
@@ -945,7 +957,7 @@ def _px4_baro(
             present = np.ones(len(t), dtype=bool)
         t, alt = t[present], alt[present]
         # each sample repeats in every IMU-rate row until the next one arrives: keep its first row only
-        first = np.concatenate(([True], (t[1:] != t[:-1]) | (alt[1:] != alt[:-1]))) if len(t) else np.ones(0, bool)
+        first = _first_of_runs(t, alt)
         if len(t):
             notes.append(f"barometer: {int(first.sum())} distinct samples in {len(first)} sensor_combined rows")
         return t[first], alt[first]
@@ -1059,7 +1071,7 @@ def _read_inertialnav_zip(p: Path) -> LogData:
         if px4 and len(h_b):
             # the PX4 exports write NTUN at every IMU row, holding the last baro value: keep each value's
             # first row (the ArduCopter exports' NTUN is the 10 Hz record itself, whole)
-            first = np.concatenate(([True], h_b[1:] != h_b[:-1]))
+            first = _first_of_runs(h_b)
             notes.append(f"barometer: {int(first.sum())} samples in {len(first)} NTUN rows (held repeats dropped)")
             t_b, h_b = t_b[first], h_b[first]
         baro = (t_b, h_b)
