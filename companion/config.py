@@ -237,6 +237,10 @@ SCHEMA: tuple[Key, ...] = (
         choices=("preset", "on", "off")),
     Key("filter", "gyro_drift_rw", float, 0.0, "rad/s^2/sqrt(Hz)",
         "random walk of the gyro bias drift rate; 0 = preset", 0, 0.01, param="NAV_GYR_DRW"),
+    Key("filter", "ukf_alpha", float, 0.0, "",
+        "spread of the sigma points (scaled unscented transform: alpha sqrt(n) sigma; beta 2, kappa 0); "
+        "0 = preset (0.6 for an autopilot's IMU, 1 otherwise; docs/estimator.md \"Sigma point spread\"). "
+        "Below about 0.52 the centre point's covariance weight is negative", 0, 1, param="NAV_UKF_ALPHA"),
     Key("filter", "baro_noise_m", float, 0.0, "m",
         "barometer white noise, 1-sigma (short-term scatter of the pressure altitude: sensor noise, "
         "rotor downwash, gusts); 0 = preset (0.5 m)", 0, 20, param="NAV_BARO_NSE"),

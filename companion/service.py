@@ -167,6 +167,7 @@ def filter_config_from(cfg: Config, base: FilterConfig | None = None) -> FilterC
         ("filter.gyro_drift_rw", "gyro_drift_rw"),
         ("filter.baro_noise_m", "baro_sigma_m"),
         ("filter.baro_bias_rw", "baro_bias_rw"),
+        ("filter.ukf_alpha", "ukf_alpha"),
     ):
         v = float(cfg[key])
         if v > 0.0:

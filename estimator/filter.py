@@ -194,8 +194,15 @@ class FilterConfig:
         Its gyro bias moves far more than an MTi's (ArduPilot SITL ramps it at 0.05 deg/s per minute, as a
         warming sensor does): the drift-rate states, and a bias random walk fast enough to follow what
         they do not explain. Measured on ArduPilot's own firmware (docs/estimator.md, "The closed loop").
+
+        Sigma points at 0.6 sqrt(n) sigma instead of sqrt(n) sigma (``ukf_alpha`` 0.6, the smallest spread
+        near 0.52 that keeps every covariance weight >= 0): at sqrt(n) (about 5 sigma for 28 states) the
+        points of a take-off with the start's 1.6 deg tilt and 0.2 m/s^2 bias sigmas sample far outside
+        the linear region, and the take-off moved the estimate 0.3 deg along the unobservable
+        tilt/accelerometer-bias direction even on the simulator's truth as GNSS (docs/estimator.md, "Sigma
+        point spread"). Eq. (23) as printed places them at one sigma.
         """
-        return cls(gyro_drift=True, gyro_bias_rw=3e-4)
+        return cls(gyro_drift=True, gyro_bias_rw=3e-4, ukf_alpha=0.6)
 
     def replace(self, **changes: object) -> FilterConfig:
         """``dataclasses.replace`` spelled as a method."""
