@@ -168,7 +168,12 @@ SCHEMA: tuple[Key, ...] = (
         "from the first valid reading (docs/estimator.md \"Barometer\"; not in the paper): auto = with "
         "filter.preset default, not with the paper's and the benchmark's; on; off",
         choices=("auto", "on", "off")),
-    Key("inputs", "baro_rate_hz", float, 10.0, "Hz", "SCALED_PRESSURE rate requested", 1, 50),
+    Key("inputs", "baro_source", str, "auto", "",
+        "which barometer: autopilot (SCALED_PRESSURE), imu (a direct MTi's BaroPressure, on the IMU's own "
+        "clock; an MTi-1/2/3 has none and is then configured without it), auto = imu when inputs.imu is a "
+        "direct MTi, else autopilot. One barometer only: two have different offsets",
+        choices=("auto", "autopilot", "imu")),
+    Key("inputs", "baro_rate_hz", float, 10.0, "Hz", "barometer rate requested (SCALED_PRESSURE or the MTi's)", 1, 50),
     Key("inputs", "request_streams", bool, True, "", "ask the autopilot for the streams at start and when they stop"),
     Key("inputs", "imu_timeout_s", float, 0.5, "s", "IMU silence (host time) after which estimates stop",
         0.05, 10, param="NAV_IMU_TOUT"),

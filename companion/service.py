@@ -88,7 +88,7 @@ from companion.outputs import EstimateOutput
 from companion.recorder import SERIAL_DEVICE
 from companion.safety import DR_TURN_DEG, HeadingSpan, SafetyConfig, SafetyNet
 from companion.stalls import GcPauses, LoopLag
-from companion.streams import StreamRequests, baro_wanted
+from companion.streams import StreamRequests, baro_source
 from companion.timebase import TimeMapper, UnixMapper
 from companion.timesync import TimeSyncPart
 from estimator.adaptive import AccelNoiseAdapter, NoiseAdapterConfig
@@ -248,6 +248,7 @@ class Core:
         self.imu_count = 0
         self.last_att: AttitudeSample | None = None
         self.last_baro: BaroSample | None = None
+        self.baro_source = baro_source(cfg)  # "autopilot", "imu" (a direct MTi's) or "" (none)
         # the barometer bias state is switched on at the first valid reading (inputs.baro = "auto") and kept
         # for every filter after it (docs/estimator.md "Barometer")
         self.baro_on = False
@@ -449,7 +450,7 @@ class Core:
                 if not self.direct_gps:
                     self._on_mav_gps(msg, host_us)
             elif kind == "SCALED_PRESSURE":
-                if baro_wanted(self.cfg):
+                if self.baro_source == "autopilot":
                     self._on_baro(decode_baro(msg))
             elif kind == "GPS_GLOBAL_ORIGIN":
                 self._on_origin(decode_origin(msg))
@@ -518,6 +519,11 @@ class Core:
             self._on_attitude(dataclasses.replace(sample, t_us=t_ap))
         elif isinstance(sample, GnssGeodetic):
             self._on_gnss(dataclasses.replace(sample, t_us=t_ap), t_host if host_us is None else host_us)
+        elif isinstance(sample, BaroSample):
+            if self.baro_source == "imu":
+                self._on_baro(dataclasses.replace(sample, t_us=t_ap))
+            else:
+                self.counters["baro_direct_unused"] += 1  # inputs.baro_source names the autopilot's (or none)
         else:
             self.reject("direct_sample_unknown_type", type=type(sample).__name__)
 
@@ -1874,6 +1880,7 @@ class Service:
                 spec, on_sample=on_sample, log=self.log,
                 imu_rate_hz=float(self.cfg["inputs.imu_rate_hz"]),
                 attitude_rate_hz=float(self.cfg["inputs.attitude_rate_hz"]),
+                baro_rate_hz=float(self.cfg["inputs.baro_rate_hz"]) if self.core.baro_source == "imu" else 0.0,
             )
             src.on_raw = self._raw_tap(SERIAL_DEVICE[src.kind], int(src.baud))
             self.sources.append(src)

@@ -22,7 +22,7 @@ from typing import Any
 from companion.config import Config
 from companion.mavio import ATT_TYPES, MSG_ID, Encoder
 
-__all__ = ["StreamRequests", "baro_wanted"]
+__all__ = ["StreamRequests", "baro_source", "baro_wanted"]
 
 _NEVER = -(1 << 62)
 
@@ -32,6 +32,17 @@ def baro_wanted(cfg: Config) -> bool:
     the paper's method and its benchmark have none)."""
     use = cfg["inputs.baro"]
     return bool(use == "on" or (use == "auto" and cfg["filter.preset"] == "default"))
+
+
+def baro_source(cfg: Config) -> str:
+    """The barometer fused: "autopilot" (SCALED_PRESSURE), "imu" (a direct MTi's BaroPressure) or "" (none;
+    ``inputs.baro_source``, auto = the MTi's when the IMU is one)."""
+    if not baro_wanted(cfg):
+        return ""
+    src = str(cfg["inputs.baro_source"])
+    if src == "auto":
+        return "autopilot" if cfg["inputs.imu"] == "mavlink" else "imu"
+    return src
 MAX_BACKOFF_US = 30_000_000
 
 
@@ -70,7 +81,7 @@ class StreamRequests:
         if not direct_gps:
             gps = "GPS_RAW_INT" if int(cfg["inputs.gps_instance"]) == 1 else "GPS2_RAW"
             out.append((gps, (gps,), float(cfg["inputs.gps_rate_hz"])))
-        if baro_wanted(cfg):
+        if baro_source(cfg) == "autopilot":
             out.append(("SCALED_PRESSURE", ("SCALED_PRESSURE",), float(cfg["inputs.baro_rate_hz"])))
         out.append(("SYSTEM_TIME", ("SYSTEM_TIME",), 1.0))
         return out

@@ -52,6 +52,7 @@ from companion.drivers.nmea import NmeaFixAssembler, NmeaParser, NmeaSolution
 from companion.drivers.serialio import SerialLink, run_with_reopen
 from companion.drivers.timing import (
     DeviceAttitudeSample,
+    DeviceBaroSample,
     DeviceClockMapper,
     DeviceGnssSample,
     DeviceImuIncrement,
@@ -59,6 +60,7 @@ from companion.drivers.timing import (
     Unwrapper,
 )
 from companion.links import LinkError, parse_device
+from estimator.baro import pressure_altitude_m
 from estimator.imu_deltas import increment
 from estimator.types import NAN, ImuIncrement
 
@@ -94,7 +96,7 @@ def parse_spec(spec: str) -> tuple[str, str, int, dict[str, str]]:
     return kind, device, baud, options
 
 
-COMMON_RATES = ("imu_rate_hz", "attitude_rate_hz", "gps_rate_hz")
+COMMON_RATES = ("imu_rate_hz", "attitude_rate_hz", "gps_rate_hz", "baro_rate_hz")
 
 
 def check_spec(spec: str) -> None:
@@ -115,9 +117,10 @@ def open_source(spec: str, *, on_sample: Callable[[object], None], log: Any = No
     """Build the source for ``spec`` (see the module docstring); nothing is opened until ``run()``.
 
     Keyword options are the source's own (``imu_hz``, ``pos_period_s``, ...; the spec's ``,key=value``
-    options win over them) plus three common ones every kind accepts and maps to its own, so a
-    caller can pass its configured rates to any source: ``imu_rate_hz`` and ``attitude_rate_hz``
-    (MTi output configuration), ``gps_rate_hz`` (NovAtel BESTPOS/BESTVEL period); NMEA ignores them.
+    options win over them) plus four common ones every kind accepts and maps to its own, so a
+    caller can pass its configured rates to any source: ``imu_rate_hz``, ``attitude_rate_hz`` and
+    ``baro_rate_hz`` (MTi output configuration; 0 = no BaroPressure), ``gps_rate_hz`` (NovAtel
+    BESTPOS/BESTVEL period); NMEA ignores them.
     """
     kind, device, baud, spec_opts = parse_spec(spec)
     if log is None:
@@ -133,6 +136,8 @@ def open_source(spec: str, *, on_sample: Callable[[object], None], log: Any = No
             mapped["imu_hz"] = rates["imu_rate_hz"]
         if "attitude_rate_hz" in rates:
             mapped["att_hz"] = rates["attitude_rate_hz"]
+        if "baro_rate_hz" in rates:
+            mapped["baro_hz"] = rates["baro_rate_hz"]
     elif kind == "novatel" and rates.get("gps_rate_hz", 0.0) > 0.0:
         mapped["pos_period_s"] = mapped["vel_period_s"] = 1.0 / rates["gps_rate_hz"]
     opts: dict[str, Any] = {**mapped, **options, **spec_opts}
@@ -279,7 +284,7 @@ class MtiSource(SensorSource):
     kind = "mti"
     OPTION_TYPES: ClassVar[dict[str, type]] = {
         "imu_hz": float, "att_hz": float, "setup": bool, "ack_timeout_s": float, "format": str,
-        "backoff_min_s": float, "backoff_max_s": float, "silence_s": float, "imu_output": str,
+        "backoff_min_s": float, "backoff_max_s": float, "silence_s": float, "imu_output": str, "baro_hz": float,
     }  # fmt: skip
     IMU_OUTPUTS = ("increments", "rates")
 
@@ -292,7 +297,11 @@ class MtiSource(SensorSource):
         self._pc = Unwrapper(1 << 16)
         self.source_counters.update({"imu_samples": 0, "imu_increments": 0, "increments_invalid": 0,
                                      "attitude_samples": 0, "attitude_invalid": 0, "clipped": 0,
-                                     "xbus_errors": 0, "setup_timeouts": 0})  # fmt: skip
+                                     "xbus_errors": 0, "setup_timeouts": 0, "baro_samples": 0,
+                                     "baro_invalid": 0})  # fmt: skip
+        # BaroPressure asked for at this rate in the set-up (0: not asked; a unit set up by hand may send it
+        # anyway, and it is read whenever it comes); False after a unit refused it (it has no barometer)
+        self.baro_refused = False
         self.generation = "unknown"  # "mk4" (MTData2) or "legacy", learnt from the set-up or the data
         out = str(self.opt("imu_output", "increments")).lower()
         if out not in self.IMU_OUTPUTS:
@@ -370,6 +379,8 @@ class MtiSource(SensorSource):
                 self.emit(DeviceImuSample(t_us, np.array(xbus.to_frd(acc_dev, m.coord)),
                                           np.array(xbus.to_frd(gyro_dev, m.coord)), device_time_us=dev_us,
                                           arrival_us=arrival_us, packet_counter=pc))  # fmt: skip
+        if isinstance(m, xbus.MtData2) and m.baro_pa is not None:
+            self._baro(t_us, dev_us, pc, m.baro_pa, arrival_us)
         q_dev: xbus.Quat | None = m.quaternion_wxyz
         if q_dev is None and m.euler_deg is not None:
             q_dev = xbus.euler_deg_to_q(*m.euler_deg)
@@ -384,6 +395,17 @@ class MtiSource(SensorSource):
                 counters["attitude_samples"] += 1
                 self.emit(DeviceAttitudeSample(t_us, np.array(q), device_time_us=dev_us, arrival_us=arrival_us,
                                                packet_counter=pc))  # fmt: skip
+
+    def _baro(self, t_us: int, dev_us: int, pc: int, press_pa: int, arrival_us: int) -> None:
+        """BaroPressure (Pa) -> a DeviceBaroSample on the IMU's clock; a pressure no barometer reads (0 from a
+        unit without one, outside 10-120 kPa) is counted and dropped."""
+        alt_m = pressure_altitude_m(float(press_pa))
+        if not math.isfinite(alt_m):
+            self.source_counters["baro_invalid"] += 1
+            return
+        self.source_counters["baro_samples"] += 1
+        self.emit(DeviceBaroSample(t_us, alt_m, float(press_pa), device_time_us=dev_us, arrival_us=arrival_us,
+                                   packet_counter=pc))  # fmt: skip
 
     def _increment(self, t_us: int, dev_us: int, pc: int, dq_dev: xbus.Quat, dv_dev: xbus.Vec3,
                    coord: str) -> ImuIncrement | None:  # fmt: skip
@@ -426,8 +448,21 @@ class MtiSource(SensorSource):
             items = [(xbus.XDI_PACKET_COUNTER, every), (xbus.XDI_SAMPLE_TIME_FINE, every),
                      (xbus.XDI_QUATERNION, round(att_hz)), (inertial[0], round(imu_hz)),
                      (inertial[1], round(imu_hz)), (xbus.XDI_STATUS_WORD, every)]  # fmt: skip
+            baro_hz = float(self.opt("baro_hz", 0.0))
+            baro = baro_hz > 0.0 and not self.baro_refused
+            if baro:
+                items.append((xbus.XDI_BARO_PRESSURE, max(1, round(baro_hz))))
             rep = await self._send_expect(link, xbus.build_output_configuration(items),
                                           (xbus.MID_SET_OUTPUT_CONFIGURATION + 1, xbus.MID_ERROR))  # fmt: skip
+            if baro and rep is not None and rep.mid == xbus.MID_ERROR:
+                # an MTi-1/2/3 has no barometer and refuses the whole configuration: once more without it,
+                # before taking the error for a first-generation unit
+                self.baro_refused = True
+                log.warning("mti_no_barometer", action="configured without BaroPressure; no barometer from "
+                            "this unit", code=rep.error_code)
+                items.pop()
+                rep = await self._send_expect(link, xbus.build_output_configuration(items),
+                                              (xbus.MID_SET_OUTPUT_CONFIGURATION + 1, xbus.MID_ERROR))  # fmt: skip
             if rep is None:
                 self.source_counters["setup_timeouts"] += 1
                 log.warning("mti_no_ack", step="SetOutputConfiguration")
@@ -448,7 +483,9 @@ class MtiSource(SensorSource):
             return
         self.configured = True
         log.info("mti_configured", generation=self.generation, imu_hz=imu_hz, att_hz=att_hz,
-                 imu_output="rates" if self.generation == "legacy" else self.imu_output)
+                 imu_output="rates" if self.generation == "legacy" else self.imu_output,
+                 baro_hz=float(self.opt("baro_hz", 0.0)) if self.generation == "mk4" and not self.baro_refused
+                 else 0.0)  # fmt: skip
 
     async def _setup_legacy(self, link: SerialLink, imu_hz: float) -> None:
         mode, settings = xbus.LEGACY_DEFAULT_MODE, xbus.LEGACY_DEFAULT_SETTINGS

@@ -36,7 +36,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
-from estimator.types import AttitudeSample, GnssGeodetic, ImuIncrement, ImuSample
+from estimator.types import AttitudeSample, BaroSample, GnssGeodetic, ImuIncrement, ImuSample
 
 DEFAULT_DRIFT_PPM = 200.0
 DEFAULT_RESYNC_S = 0.5
@@ -145,6 +145,17 @@ class DeviceImuIncrement(ImuIncrement):
 class DeviceAttitudeSample(AttitudeSample):
     """An AttitudeSample from a direct serial AHRS; ``t_us`` is host monotonic."""
 
+    device_time_us: int = -1
+    arrival_us: int = -1
+    packet_counter: int = -1
+
+
+@dataclass(frozen=True, slots=True)
+class DeviceBaroSample(BaroSample):
+    """A BaroSample from a direct serial sensor's barometer (the MTi's BaroPressure); ``t_us`` is host
+    monotonic. ``press_pa`` is the pressure it sent, ``alt_m`` its ISA pressure altitude."""
+
+    press_pa: float = float("nan")
     device_time_us: int = -1
     arrival_us: int = -1
     packet_counter: int = -1

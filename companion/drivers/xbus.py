@@ -79,6 +79,7 @@ XDI_SAMPLE_TIME_COARSE = 0x1070
 XDI_QUATERNION = 0x2010
 XDI_ROTATION_MATRIX = 0x2020
 XDI_EULER_ANGLES = 0x2030
+XDI_BARO_PRESSURE = 0x3010  # uint32, Pa (MTi-7, MTi-100/G-710/600 series; not the MTi-1/2/3)
 XDI_DELTA_V = 0x4010
 XDI_ACCELERATION = 0x4020
 XDI_FREE_ACCELERATION = 0x4030
@@ -184,6 +185,7 @@ class MtData2:
     # DeltaQ, the attitude change, and DeltaV, the velocity change, in the sensor frame of ``coord``
     delta_q_wxyz: Quat | None = None
     delta_v_mps: Vec3 | None = None
+    baro_pa: int | None = None  # BaroPressure (0x3010), static pressure in Pa, as sent (0 from a unit without one)
 
 
 @dataclass(frozen=True, slots=True)
@@ -388,7 +390,8 @@ def decode_mtdata2(payload: bytes | memoryview, nbytes: int = 0) -> MtData2 | No
                    reals.get(XDI_QUATERNION), reals.get(XDI_EULER_ANGLES), reals.get(XDI_ACCELERATION),  # type: ignore[arg-type]
                    reals.get(XDI_FREE_ACCELERATION), reals.get(XDI_RATE_OF_TURN), reals.get(XDI_MAGNETIC_FIELD),  # type: ignore[arg-type]
                    None if temp is None else temp[0], ints.get(XDI_STATUS_WORD, sw), COORD_NAMES[coord],
-                   tuple(unknown), nbytes, reals.get(XDI_DELTA_Q), reals.get(XDI_DELTA_V))  # type: ignore[arg-type]  # fmt: skip
+                   tuple(unknown), nbytes, reals.get(XDI_DELTA_Q), reals.get(XDI_DELTA_V),  # type: ignore[arg-type]
+                   ints.get(XDI_BARO_PRESSURE))  # fmt: skip
 
 
 # --- MTData2 fast path ------------------------------------------------------------------------------
@@ -400,8 +403,11 @@ def decode_mtdata2(payload: bytes | memoryview, nbytes: int = 0) -> MtData2 | No
 
 _SLOT = {XDI_PACKET_COUNTER: 0, XDI_SAMPLE_TIME_FINE: 1, XDI_SAMPLE_TIME_COARSE: 2, XDI_QUATERNION: 3,
          XDI_EULER_ANGLES: 4, XDI_ACCELERATION: 5, XDI_FREE_ACCELERATION: 6, XDI_RATE_OF_TURN: 7,
-         XDI_MAGNETIC_FIELD: 8, XDI_TEMPERATURE: 9, XDI_STATUS_WORD: 10, XDI_DELTA_Q: 11, XDI_DELTA_V: 12}  # fmt: skip
-_INT_FMT = {XDI_PACKET_COUNTER: "H", XDI_SAMPLE_TIME_FINE: "I", XDI_SAMPLE_TIME_COARSE: "I", XDI_STATUS_WORD: "I"}
+         XDI_MAGNETIC_FIELD: 8, XDI_TEMPERATURE: 9, XDI_STATUS_WORD: 10, XDI_DELTA_Q: 11, XDI_DELTA_V: 12,
+         XDI_BARO_PRESSURE: 13}  # fmt: skip
+_SCALAR_SLOTS = (0, 1, 2, 9, 10, 13)  # the slots of one number (the rest are tuples)
+_INT_FMT = {XDI_PACKET_COUNTER: "H", XDI_SAMPLE_TIME_FINE: "I", XDI_SAMPLE_TIME_COARSE: "I", XDI_STATUS_WORD: "I",
+            XDI_BARO_PRESSURE: "I"}
 _COUNT = {XDI_QUATERNION: 4, XDI_EULER_ANGLES: 3, XDI_ACCELERATION: 3, XDI_FREE_ACCELERATION: 3,
           XDI_RATE_OF_TURN: 3, XDI_MAGNETIC_FIELD: 3, XDI_TEMPERATURE: 1, XDI_DELTA_Q: 4, XDI_DELTA_V: 3}  # fmt: skip
 
@@ -424,9 +430,9 @@ class _Layout:
         v = self.st.unpack(payload)
         if self.hdr_get(v) != self.hdr_vals:
             return None
-        args: list[object] = [None] * 13
+        args: list[object] = [None] * 14
         for slot, a, b in self.fields:
-            args[slot] = v[a] if b == a + 1 and slot in (0, 1, 2, 9, 10) else v[a:b]
+            args[slot] = v[a] if b == a + 1 and slot in _SCALAR_SLOTS else v[a:b]
         return MtData2(*args[:11], self.coord, self.unknown, nbytes, *args[11:])  # type: ignore[arg-type, call-arg]
 
 

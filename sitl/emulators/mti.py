@@ -30,7 +30,7 @@ import math
 import struct
 from collections.abc import Iterable, Iterator, Sequence
 
-from estimator.types import AttitudeSample, ImuSample
+from estimator.types import AttitudeSample, BaroSample, ImuSample
 from sitl.emulators.pty import PtyEmulator
 
 PRE, BID = 0xFA, 0xFF
@@ -40,6 +40,12 @@ DEFAULT_ITEMS = [(0x1020, 0xFFFF), (0x1060, 0xFFFF), (0x2010, 0xFFFF), (0x4020, 
 GRAVITY_MPS2 = 9.80665
 SDI_SUBSTEPS = 32  # sub-steps of the emulated strapdown integration per output interval (3.2 kHz at 100 Hz;
 # divided among the internal intervals when the samples are given at the unit's internal rate, sdi_factor)
+
+
+def _isa_pressure_pa(alt_m: float) -> float:
+    """ICAO standard atmosphere below 11 km: the static pressure at a pressure altitude (written here, not
+    taken from the estimator, so that the emulator checks the service's formula instead of sharing it)."""
+    return float(101325.0 * (1.0 - 2.25577e-5 * alt_m) ** 5.25588)
 
 
 def frame(mid: int, payload: bytes = b"") -> bytes:
@@ -108,7 +114,8 @@ class MtiEmulator(PtyEmulator):
 
     def __init__(self, imu: Sequence[ImuSample], ahrs: Sequence[AttitudeSample] | None = None, *,
                  generation: str = "mk4", stf0: int = 12_345_678, counter0: int = 65_000,
-                 status_word: int = 0x3 | 0x18, sdi_factor: int = 1, **kw: object) -> None:  # fmt: skip
+                 status_word: int = 0x3 | 0x18, sdi_factor: int = 1, baro: Sequence[BaroSample] | None = None,
+                 has_baro: bool = True, **kw: object) -> None:  # fmt: skip
         if generation not in ("mk4", "legacy"):
             raise ValueError(f"generation must be 'mk4' or 'legacy', not {generation!r}")
         if sdi_factor < 1:
@@ -119,6 +126,11 @@ class MtiEmulator(PtyEmulator):
         self.internal = list(imu)
         self.imu = self.internal[::self.sdi_factor]
         self.ahrs = list(ahrs) if ahrs is not None else []
+        # BaroPressure (0x3010) when configured: the latest of ``baro`` (ISA pressure of its altitude), as an
+        # MTi-7/100/600 sends it; ``has_baro=False`` is an MTi-1/2/3, which refuses a configuration asking for it
+        self.baro = list(baro) if baro is not None else []
+        self.has_baro = has_baro
+        self._press_pa: int | None = None
         self.generation = generation
         self.stf0 = stf0
         self.counter0 = counter0
@@ -146,10 +158,15 @@ class MtiEmulator(PtyEmulator):
         j = 0
         q = (1.0, 0.0, 0.0, 0.0)
         t_first = self.imu[0].t_us if self.imu else 0
+        baro = self.baro
+        b = 0
         for k, s in enumerate(self.imu):
             while j < len(ahrs) and ahrs[j].t_us <= s.t_us:
                 q = tuple(float(x) for x in ahrs[j].q_ned_from_body_wxyz)  # type: ignore[assignment]
                 j += 1
+            while b < len(baro) and baro[b].t_us <= s.t_us:
+                self._press_pa = round(_isa_pressure_pa(baro[b].alt_m))
+                b += 1
             stf = (self.stf0 + (s.t_us - t_first) // 100) & 0xFFFFFFFF
             counter = (self.counter0 + k) & 0xFFFF
             if self.generation == "mk4":
@@ -233,6 +250,10 @@ class MtiEmulator(PtyEmulator):
                 data = encode_reals((25.0,), prec)
             elif kind == 0xE020:
                 data = struct.pack(">I", self.status_word)
+            elif kind == 0x3010:
+                if self._press_pa is None:
+                    continue
+                data = struct.pack(">I", self._press_pa)
             else:
                 continue
             out += struct.pack(">HB", xdi, len(data)) + data
@@ -340,6 +361,8 @@ class MtiEmulator(PtyEmulator):
                 return frame(0x42, bytes((4,)))
             if payload:
                 items = [struct.unpack_from(">HH", payload, 4 * i) for i in range(len(payload) // 4)]
+                if not self.has_baro and any(x & 0xFFF0 == 0x3010 for x, _ in items):
+                    return frame(0x42, bytes((0x20,)))  # an output this unit does not have: the whole set refused
                 self.items = [(x, f) for x, f in items if x != 0]
             return frame(0xC1, struct.pack(f">{2 * len(self.items)}H", *(v for it in self.items for v in it)))
         if self.generation == "legacy" or mid in (0x04, 0x0C):

@@ -138,7 +138,7 @@ def flown(tmp_path_factory: pytest.TempPathFactory, scenario_input: ReplayInput)
     """Fly the short scenario once through the real service process with direct sensors."""
     d: Path = tmp_path_factory.mktemp("direct")
     inp = scenario_input
-    mti = MtiEmulator(inp.imu, inp.attitude)
+    mti = MtiEmulator(inp.imu, inp.attitude, baro=inp.baro)  # an MTi-G-710 class unit: it has a barometer
     nov = NovatelEmulator(inp.gnss)
     port = free_udp_port()
     cmd = _service_cmd(port, d, ["--imu", f"mti:{mti.path}:115200", "--gps", f"novatel:{nov.path}:115200"])
@@ -173,6 +173,17 @@ class TestDirectSensors:
         assert stats["mti_commands"] == [0x30, 0xC0, 0x10]
         assert stats["novatel_commands"][:2] == ["UNLOGALL", "LOG BESTPOSB ONTIME 0.05"]  # type: ignore[index]
         assert stats["mti"]["frames"] > 1000  # type: ignore[index]
+
+    def test_the_mti_barometer_is_the_vertical_aid(self, flown: tuple[ReplayResult, dict[str, object]]) -> None:
+        """inputs.baro_source auto with a direct MTi: its BaroPressure is asked for in the set-up and fused
+        (its own clock, through the queue and the record); no reading of it left unused."""
+        _, stats = flown
+        log = str(stats["log"])
+        assert '"mti_configured"' in log and '"baro_hz": 10.0' in log, _tail(stats)
+        assert '"baro_on"' in log, _tail(stats)
+        stop = [json.loads(line) for line in log.splitlines() if '"service_stop"' in line]
+        assert stop and stop[-1].get("baro_fused", 0) > 50, _tail(stats)
+        assert stop[-1].get("baro_direct_unused", 0) == 0
 
     def test_estimates_flow_and_are_finite(self, flown: tuple[ReplayResult, dict[str, object]]) -> None:
         """Estimates come back at the output rate, all finite."""
