@@ -82,10 +82,11 @@ def test_a_unit_without_a_barometer_keeps_its_imu() -> None:
 
 
 def test_an_absent_pressure_is_counted_not_emitted() -> None:
-    from companion.drivers.sources import open_source
+    from companion.drivers.sources import MtiSource, open_source
 
     got: list[object] = []
     src = open_source("mti:/dev/null:115200", on_sample=got.append)
+    assert isinstance(src, MtiSource)
     m = xbus.decode_mtdata2(_payload(0))
     assert m is not None and m.baro_pa == 0
     src._data(m, 1_000_000)
