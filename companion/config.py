@@ -283,7 +283,8 @@ SCHEMA: tuple[Key, ...] = (
         "10 deg off); 0 = preset (the attitude sigma)", 0, 3.2, param="NAV_INIT_YSIG"),
     Key("filter", "init_accel_bias_sigma_mps2", float, 0.0, "m/s^2",
         "1-sigma per axis of the accelerometer bias the filter starts from (a_b and a_w together, split "
-        "equally; not the AS variant's scale); 0 = preset (0.28: EKF3's and EKF2's 0.2 per state). Before "
+        "equally; not the AS variant's scale); 0 = preset (0.2 for an autopilot's IMU, EKF3's and EKF2's "
+        "prior on their one bias state; 0.28 otherwise, 0.2 on each of a_b and a_w). Before "
         "the vehicle has turned with GNSS, the tilt/bias split is unobservable and this prior decides it: "
         "smaller only for an IMU whose calibration is known to be that good (docs/estimator.md)",
         0, 2, param="NAV_INIT_ABSIG"),

@@ -201,8 +201,15 @@ class FilterConfig:
         the linear region, and the take-off moved the estimate 0.3 deg along the unobservable
         tilt/accelerometer-bias direction even on the simulator's truth as GNSS (docs/estimator.md, "Sigma
         point spread"). Eq. (23) as printed places them at one sigma.
+
+        The accelerometer bias starts at 0.2 m/s^2 per axis in all (a_b and a_w 0.2/sqrt(2) each), the prior
+        EKF3 and EKF2 put on their one bias state; ``FilterConfig()``'s 0.2 on each of the two is 0.28 on
+        their sum. Before the first turn that prior decides the tilt/bias split (docs/estimator.md, "The
+        closed loop", point 6).
         """
-        return cls(gyro_drift=True, gyro_bias_rw=3e-4, ukf_alpha=0.6)
+        each = 0.2 / math.sqrt(2.0)
+        return cls(gyro_drift=True, gyro_bias_rw=3e-4, ukf_alpha=0.6, init_acc_bias_sigma_mps2=each,
+                   init_awnb_sigma=each)
 
     def replace(self, **changes: object) -> FilterConfig:
         """``dataclasses.replace`` spelled as a method."""
