@@ -43,6 +43,8 @@ def baro_source(cfg: Config) -> str:
     if src == "auto":
         return "autopilot" if cfg["inputs.imu"] == "mavlink" else "imu"
     return src
+
+
 MAX_BACKOFF_US = 30_000_000
 
 

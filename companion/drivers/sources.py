@@ -299,8 +299,8 @@ class MtiSource(SensorSource):
                                      "attitude_samples": 0, "attitude_invalid": 0, "clipped": 0,
                                      "xbus_errors": 0, "setup_timeouts": 0, "baro_samples": 0,
                                      "baro_invalid": 0})  # fmt: skip
-        # BaroPressure asked for at this rate in the set-up (0: not asked; a unit set up by hand may send it
-        # anyway, and it is read whenever it comes); False after a unit refused it (it has no barometer)
+        # True once the unit refused a configuration naming BaroPressure (it has no barometer): not asked again.
+        # BaroPressure is asked for at the option baro_hz (0: not asked), and read whenever it comes
         self.baro_refused = False
         self.generation = "unknown"  # "mk4" (MTData2) or "legacy", learnt from the set-up or the data
         out = str(self.opt("imu_output", "increments")).lower()
@@ -441,6 +441,7 @@ class MtiSource(SensorSource):
         att_hz = float(self.opt("att_hz", imu_hz))
         fmt = str(self.opt("format", "auto")).lower()
         legacy = fmt == "legacy"
+        baro_hz = float(self.opt("baro_hz", 0.0))
         if not legacy:
             every = xbus.FREQ_EVERY_PACKET
             inertial = (xbus.XDI_DELTA_Q, xbus.XDI_DELTA_V) if self.imu_output == "increments" else \
@@ -448,7 +449,6 @@ class MtiSource(SensorSource):
             items = [(xbus.XDI_PACKET_COUNTER, every), (xbus.XDI_SAMPLE_TIME_FINE, every),
                      (xbus.XDI_QUATERNION, round(att_hz)), (inertial[0], round(imu_hz)),
                      (inertial[1], round(imu_hz)), (xbus.XDI_STATUS_WORD, every)]  # fmt: skip
-            baro_hz = float(self.opt("baro_hz", 0.0))
             baro = baro_hz > 0.0 and not self.baro_refused
             if baro:
                 items.append((xbus.XDI_BARO_PRESSURE, max(1, round(baro_hz))))
@@ -484,8 +484,7 @@ class MtiSource(SensorSource):
         self.configured = True
         log.info("mti_configured", generation=self.generation, imu_hz=imu_hz, att_hz=att_hz,
                  imu_output="rates" if self.generation == "legacy" else self.imu_output,
-                 baro_hz=float(self.opt("baro_hz", 0.0)) if self.generation == "mk4" and not self.baro_refused
-                 else 0.0)  # fmt: skip
+                 baro_hz=baro_hz if self.generation == "mk4" and not self.baro_refused else 0.0)
 
     async def _setup_legacy(self, link: SerialLink, imu_hz: float) -> None:
         mode, settings = xbus.LEGACY_DEFAULT_MODE, xbus.LEGACY_DEFAULT_SETTINGS

@@ -130,7 +130,6 @@ class MtiEmulator(PtyEmulator):
         # MTi-7/100/600 sends it; ``has_baro=False`` is an MTi-1/2/3, which refuses a configuration asking for it
         self.baro = list(baro) if baro is not None else []
         self.has_baro = has_baro
-        self._press_pa: int | None = None
         self.generation = generation
         self.stf0 = stf0
         self.counter0 = counter0
@@ -160,17 +159,18 @@ class MtiEmulator(PtyEmulator):
         t_first = self.imu[0].t_us if self.imu else 0
         baro = self.baro
         b = 0
+        press_pa: int | None = None
         for k, s in enumerate(self.imu):
             while j < len(ahrs) and ahrs[j].t_us <= s.t_us:
                 q = tuple(float(x) for x in ahrs[j].q_ned_from_body_wxyz)  # type: ignore[assignment]
                 j += 1
             while b < len(baro) and baro[b].t_us <= s.t_us:
-                self._press_pa = round(_isa_pressure_pa(baro[b].alt_m))
+                press_pa = round(_isa_pressure_pa(baro[b].alt_m))
                 b += 1
             stf = (self.stf0 + (s.t_us - t_first) // 100) & 0xFFFFFFFF
             counter = (self.counter0 + k) & 0xFFFF
             if self.generation == "mk4":
-                yield s.t_us, self._mtdata2(k, counter, stf, s, q)
+                yield s.t_us, self._mtdata2(k, counter, stf, s, q, press_pa)
             else:
                 yield s.t_us, self._mtdata(counter, s, q)
 
@@ -214,7 +214,8 @@ class MtiEmulator(PtyEmulator):
             q = _qmul(q, _rotvec_quat([h * c for c in w]))
         return q, tuple(dv)
 
-    def _mtdata2(self, k: int, counter: int, stf: int, s: ImuSample, q: Sequence[float]) -> bytes:
+    def _mtdata2(self, k: int, counter: int, stf: int, s: ImuSample, q: Sequence[float],
+                 press_pa: int | None = None) -> bytes:
         out = bytearray()
         inc: tuple[tuple[float, ...], tuple[float, ...]] | None = None
         for xdi, freq in self.items:
@@ -251,9 +252,9 @@ class MtiEmulator(PtyEmulator):
             elif kind == 0xE020:
                 data = struct.pack(">I", self.status_word)
             elif kind == 0x3010:
-                if self._press_pa is None:
+                if press_pa is None:  # no barometer reading yet
                     continue
-                data = struct.pack(">I", self._press_pa)
+                data = struct.pack(">I", press_pa)
             else:
                 continue
             out += struct.pack(">HB", xdi, len(data)) + data
